@@ -1,0 +1,43 @@
+"""Generic exact and approximate inference for HMM-structured models on tensors.
+
+Nothing here knows about forces, robots or files: models hand over log
+potentials (:class:`HMMPotentials`) and weighted M-steps, and receive posteriors.
+"""
+
+from .em import EMModel, EMResult, fit_em, reseed_dead_phases
+from .kmeans import KMeansResult, kmeans
+from .messages import filter_predict, filter_update, forward_backward, forward_filter, log_partition, most_likely_path
+from .queries import filtered, posterior, viterbi
+from .potentials import Filtered, HMMPotentials, Posterior
+from .regression import LinearGaussianFit, linear_gaussian_log_prior, weighted_linear_regression
+from .softmax_regression import SoftmaxFit, fit_softmax_regression, softmax_objective
+from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
+
+__all__ = [
+    "ConvergenceWarning",
+    "EMModel",
+    "EMResult",
+    "Filtered",
+    "HMMPotentials",
+    "KMeansResult",
+    "LikelihoodDecreaseWarning",
+    "LinearGaussianFit",
+    "Posterior",
+    "SoftmaxFit",
+    "filter_predict",
+    "filter_update",
+    "fit_em",
+    "fit_softmax_regression",
+    "forward_backward",
+    "filtered",
+    "forward_filter",
+    "kmeans",
+    "linear_gaussian_log_prior",
+    "log_partition",
+    "most_likely_path",
+    "posterior",
+    "reseed_dead_phases",
+    "softmax_objective",
+    "viterbi",
+    "weighted_linear_regression",
+]

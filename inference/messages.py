@@ -1,0 +1,193 @@
+"""Exact message passing over padded batches: smoother, filter, Viterbi.
+
+Everything takes :class:`~inference.potentials.HMMPotentials` and knows nothing
+about the model that produced them. Two smoothers give the same answer:
+
+* ``"kernel"``: a compiled scaled forward-backward (CPU, float64), the fast path;
+* ``"scan"``: the log partition function by a pairwise (associative) reduction
+  over time, with the posteriors obtained as its gradient with respect to the
+  log potentials; it runs on any torch device and in any float dtype.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .potentials import Filtered, HMMPotentials, Posterior
+
+
+def forward_backward(potentials: HMMPotentials, method: str = "auto") -> Posterior:
+    """Smoothed posteriors and log marginal likelihoods of every chain.
+
+    Args:
+        potentials: log potentials of ``N`` chains padded to ``T`` steps.
+        method: ``"kernel"``, ``"scan"`` or ``"auto"`` (kernel for float64 on CPU).
+
+    Returns:
+        :class:`Posterior` with ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding).
+    """
+    potentials.validate()
+    if method == "auto":
+        on_cpu = potentials.log_likelihood.device.type == "cpu"
+        method = "kernel" if on_cpu and potentials.log_likelihood.dtype == torch.float64 else "scan"
+    if method == "kernel":
+        return _kernel_forward_backward(potentials)
+    if method == "scan":
+        return _scan_forward_backward(potentials)
+    raise ValueError(f"method must be 'auto', 'kernel' or 'scan', not {method!r}")
+
+
+def log_partition(potentials: HMMPotentials) -> Tensor:
+    """``(N,)`` log marginal likelihoods by the pairwise reduction; differentiable."""
+    num_states = potentials.log_likelihood.shape[-1]
+    mask = potentials.mask
+    identity = _log_identity(num_states, potentials.log_likelihood)
+    steps = potentials.log_transition + potentials.log_likelihood[:, 1:, None, :]
+    steps = torch.where(mask[:, 1:, None, None], steps, identity)
+    while steps.shape[1] > 1:
+        if steps.shape[1] % 2:
+            steps = torch.cat([steps, identity.expand(steps.shape[0], 1, -1, -1)], dim=1)
+        steps = _log_matmul_exp(steps[:, 0::2], steps[:, 1::2])
+    start = potentials.log_initial + potentials.log_likelihood[:, 0]
+    if steps.shape[1] == 0:
+        return torch.logsumexp(start, -1)
+    return torch.logsumexp(start[:, :, None] + steps[:, 0], dim=(-2, -1))
+
+
+def forward_filter(potentials: HMMPotentials) -> Filtered:
+    """Predicted and filtered phase probabilities, one step at a time.
+
+    The time recursion is the only loop; it is vectorised over chains. Padded
+    steps repeat the last valid probabilities.
+    """
+    potentials.validate()
+    log_initial, log_transition, log_likelihood, mask = potentials
+    num_steps = log_likelihood.shape[1]
+    predicted = torch.empty_like(log_likelihood)
+    filtered = torch.empty_like(log_likelihood)
+    log_norm = torch.zeros_like(log_likelihood[:, 0, 0])
+    log_predicted = torch.log_softmax(log_initial, -1)
+    for t in range(num_steps):
+        if t > 0:
+            step = filter_predict(log_filtered, log_transition[:, t - 1])
+            log_predicted = torch.where(mask[:, t, None], step, log_filtered)
+        log_filtered_new, increment = filter_update(log_predicted, log_likelihood[:, t])
+        valid = mask[:, t]
+        log_filtered = log_filtered_new if t == 0 else torch.where(valid[:, None], log_filtered_new, log_filtered)
+        log_norm = log_norm + torch.where(valid, increment, torch.zeros_like(increment))
+        predicted[:, t] = log_predicted.exp()
+        filtered[:, t] = log_filtered.exp()
+    return Filtered(log_norm, predicted, filtered, mask)
+
+
+def filter_predict(log_filtered: Tensor, log_transition: Tensor) -> Tensor:
+    """``log p(rho_t | past)`` from ``log p(rho_{t-1} | past)`` ``(..., K)`` and ``(..., K, K)``."""
+    return torch.logsumexp(log_filtered[..., :, None] + log_transition, dim=-2)
+
+
+def filter_update(log_predicted: Tensor, log_likelihood: Tensor) -> tuple[Tensor, Tensor]:
+    """Condition ``log_predicted (..., K)`` on one observation; returns (log posterior, log evidence)."""
+    joint = log_predicted + log_likelihood
+    evidence = torch.logsumexp(joint, -1)
+    return joint - evidence[..., None], evidence
+
+
+def most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
+    """Most probable phase paths.
+
+    Returns:
+        ``paths (N, T)`` long (``-1`` on padding) and ``log_joint (N,)``, the log
+        probability of each path jointly with the observations.
+    """
+    potentials.validate()
+    log_initial, log_transition, log_likelihood, mask = potentials
+    num_chains, num_steps, num_states = log_likelihood.shape
+    score = log_initial + log_likelihood[:, 0]
+    backpointers = torch.zeros(num_chains, num_steps, num_states, dtype=torch.long, device=mask.device)
+    for t in range(1, num_steps):
+        candidates = score[:, :, None] + log_transition[:, t - 1]
+        best, argbest = candidates.max(dim=-2)
+        valid = mask[:, t, None]
+        score = torch.where(valid, best + log_likelihood[:, t], score)
+        arange = torch.arange(num_states, device=mask.device).expand(num_chains, -1)
+        backpointers[:, t] = torch.where(valid, argbest, arange)
+    log_joint, state = score.max(-1)
+    paths = torch.empty(num_chains, num_steps, dtype=torch.long, device=mask.device)
+    for t in range(num_steps - 1, -1, -1):
+        paths[:, t] = state
+        state = backpointers[:, t].gather(-1, state[:, None]).squeeze(-1)
+    return torch.where(mask, paths, torch.full_like(paths, -1)), log_joint
+
+
+def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
+    from .kernels import scaled_forward_backward
+
+    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials)
+    if log_likelihood.device.type != "cpu" or log_likelihood.dtype != torch.float64:
+        raise ValueError("the kernel smoother needs float64 tensors on the CPU; use method='scan'")
+    initial_shift = _safe_amax(log_initial, (-1,))
+    transition_shift = _safe_amax(log_transition, (-2, -1))
+    likelihood_shift = _safe_amax(log_likelihood, (-1,))
+    initial = (log_initial - initial_shift[..., None]).exp().numpy()
+    transition = (log_transition - transition_shift[..., None, None]).exp().contiguous().numpy()
+    likelihood = (log_likelihood - likelihood_shift[..., None]).exp().contiguous().numpy()
+    lengths = mask.sum(-1).numpy()
+    gamma = torch.zeros_like(log_likelihood)
+    xi = torch.zeros_like(log_transition)
+    log_scale = torch.empty_like(log_initial[:, 0])
+    scaled_forward_backward(
+        initial, transition, likelihood, lengths, gamma.numpy(), xi.numpy(), log_scale.numpy()
+    )
+    valid_transitions = mask[:, 1:]
+    log_likelihood_total = (
+        log_scale
+        + initial_shift
+        + (likelihood_shift * mask).sum(-1)
+        + (transition_shift * valid_transitions).sum(-1)
+    )
+    failed = torch.isnan(log_scale)
+    if failed.any():
+        index = failed.nonzero().squeeze(-1)
+        subset = HMMPotentials(*(p[index] for p in (log_initial, log_transition, log_likelihood, mask)))
+        rescue = _scan_forward_backward(subset)
+        gamma[index], xi[index] = rescue.gamma, rescue.xi
+        log_likelihood_total[index] = rescue.log_likelihood
+    return Posterior(log_likelihood_total, gamma, xi, mask)
+
+
+def _scan_forward_backward(potentials: HMMPotentials) -> Posterior:
+    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials)
+    with torch.enable_grad():
+        log_initial = log_initial.requires_grad_()
+        log_transition = log_transition.requires_grad_()
+        log_likelihood = log_likelihood.requires_grad_()
+        log_z = log_partition(HMMPotentials(log_initial, log_transition, log_likelihood, mask))
+        if log_transition.shape[1] == 0:
+            (gamma,) = torch.autograd.grad(log_z.sum(), [log_likelihood])
+            xi = torch.zeros_like(log_transition)
+        else:
+            gamma, xi = torch.autograd.grad(log_z.sum(), [log_likelihood, log_transition])
+    return Posterior(log_z.detach(), gamma * mask[..., None], xi * mask[:, 1:, None, None], mask)
+
+
+def _log_identity(num_states: int, like: Tensor) -> Tensor:
+    eye = torch.eye(num_states, dtype=torch.bool, device=like.device)
+    zeros = torch.zeros((), dtype=like.dtype, device=like.device)
+    return torch.where(eye, zeros, torch.full_like(zeros, -torch.inf))
+
+
+def _safe_amax(x: Tensor, dims: tuple[int, ...]) -> Tensor:
+    """Maximum over ``dims``, detached, with -inf replaced by 0 so that shifting stays finite."""
+    shift = x.detach().amax(dim=dims)
+    return torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+
+
+def _log_matmul_exp(a: Tensor, b: Tensor) -> Tensor:
+    """``log(exp(a) @ exp(b))`` for ``(..., K, K)`` tensors, stable and NaN-free on -inf entries."""
+    shift_a = _safe_amax(a, (-1,))[..., :, None]
+    shift_b = _safe_amax(b, (-2,))[..., None, :]
+    product = torch.matmul((a - shift_a).exp(), (b - shift_b).exp())
+    positive = product > 0
+    safe = torch.where(positive, product, torch.ones_like(product))
+    return torch.where(positive, safe.log(), torch.full_like(product, -torch.inf)) + shift_a + shift_b

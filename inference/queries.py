@@ -1,0 +1,39 @@
+"""Posterior queries on a model and its data (what users call after fitting)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor
+
+from .messages import forward_backward, forward_filter, most_likely_path
+from .potentials import Filtered, Posterior
+
+
+def posterior(model: Any, data: Any, method: str = "auto") -> Posterior:
+    """Smoothed phase posteriors of ``data`` under ``model``.
+
+    A single item (not a list) gives that chain's :class:`Posterior` without the
+    batch dimension, trimmed to its length.
+    """
+    result = forward_backward(model.potentials(model.prepare(data)), method=method)
+    return result if _is_batch(data) else result.chain(0)
+
+
+def viterbi(model: Any, data: Any) -> Tensor:
+    """Most probable phase of every step: ``(N, T)`` (``-1`` on padding), or ``(T,)`` for one item."""
+    paths, _ = most_likely_path(model.potentials(model.prepare(data)))
+    return paths if _is_batch(data) else paths[0]
+
+
+def filtered(model: Any, data: Any) -> Filtered:
+    """Predicted and filtered phase probabilities (causal, what an online filter sees)."""
+    result = forward_filter(model.potentials(model.prepare(data)))
+    if _is_batch(data):
+        return result
+    length = int(result.mask[0].sum())
+    return Filtered(result.log_likelihood[0], result.predicted[0, :length], result.filtered[0, :length], result.mask[0, :length])
+
+
+def _is_batch(data: Any) -> bool:
+    return isinstance(data, (list, tuple)) or hasattr(data, "batch")

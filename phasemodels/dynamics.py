@@ -1,0 +1,96 @@
+"""Linear-Gaussian autoregressive dynamics, one per phase.
+
+    s_{t+1} | s_t, a_t, rho_t = k  ~  N(A_k s_t + B_k a_t, Sigma_k),   a_t = [w_t, 1]
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from inference import linear_gaussian_log_prior, weighted_linear_regression
+
+
+def linear_gaussian_log_density(
+    transition_matrix: Tensor, input_matrix: Tensor, scale_tril: Tensor, state: Tensor, wrench: Tensor
+) -> Tensor:
+    """``(N, T, K)`` log N(s_{t+1}; A_k s_t + B_k [w_t, 1], Sigma_k) for every step and phase.
+
+    Args:
+        transition_matrix: ``(K, m, m)`` A_k.
+        input_matrix: ``(K, m, w + 1)`` B_k (its last column is the offset).
+        scale_tril: ``(K, m, m)`` Cholesky factors of Sigma_k.
+        state: ``(N, L, m)``; wrench: ``(N, L, w)``.
+    """
+    inputs = torch.cat([wrench[:, :-1], torch.ones_like(wrench[:, :-1, :1])], -1)
+    # Predict the increment so that large absolute positions do not cost precision.
+    eye = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device)
+    predicted = torch.einsum("kij,ntj->kint", transition_matrix - eye, state[:, :-1])
+    predicted = predicted + torch.einsum("kij,ntj->kint", input_matrix, inputs)
+    increment = (state[:, 1:] - state[:, :-1]).permute(2, 0, 1)  # (m, N, T)
+    residual = (increment[None] - predicted).flatten(2)  # (K, m, N*T)
+    whitened = torch.linalg.solve_triangular(scale_tril, residual, upper=False)
+    half_log_det = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
+    dim = state.shape[-1]
+    log_density = -0.5 * whitened.square().sum(1) - half_log_det[:, None] - 0.5 * dim * math.log(2 * math.pi)
+    return log_density.reshape(-1, state.shape[0], state.shape[1] - 1).permute(1, 2, 0)
+
+
+class LinearGaussianDynamics(nn.Module):
+    """Per-phase AR dynamics with their weighted closed-form MAP M-step.
+
+    The prior (see :mod:`inference.regression`) is scaled by the data so that a fit
+    in metres and one in millimetres agree: the ridge precision of each regressor
+    is ``ridge`` times its variance over the training data, and the covariance
+    floor is ``covariance_floor`` times the variance of the state increments.
+    """
+
+    def __init__(self, num_phases: int, state_dim: int, wrench_dim: int, ridge: float, covariance_floor: float, dtype: torch.dtype):
+        super().__init__()
+        self.num_phases, self.state_dim, self.wrench_dim = num_phases, state_dim, wrench_dim
+        self.ridge, self.covariance_floor = ridge, covariance_floor
+        k, m, w = num_phases, state_dim, wrench_dim
+        eye = torch.eye(m, dtype=dtype)
+        self.register_buffer("transition_matrix", eye.expand(k, m, m).clone())
+        self.register_buffer("input_matrix", torch.zeros(k, m, w + 1, dtype=dtype))
+        self.register_buffer("scale_tril", eye.expand(k, m, m).clone())
+        self.register_buffer("prior_precision", torch.zeros(m + w, dtype=dtype))
+        self.register_buffer("prior_scale", torch.zeros(m, m, dtype=dtype))
+
+    @property
+    def covariance(self) -> Tensor:
+        """``(K, m, m)`` Sigma_k."""
+        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
+
+    def set_prior(self, regressors: Tensor, increments: Tensor) -> None:
+        """Scale the prior to the data: ``regressors (n, m + w)``, ``increments (n, m)`` of valid steps."""
+        tiny = torch.finfo(regressors.dtype).tiny
+        self.prior_precision = self.ridge * regressors.var(0).clamp_min(tiny)
+        scale = self.covariance_floor * increments.var(0).mean().clamp_min(tiny)
+        self.prior_scale = scale * torch.eye(self.state_dim, dtype=regressors.dtype, device=regressors.device)
+
+    def log_likelihood(self, state: Tensor, wrench: Tensor) -> Tensor:
+        """``(N, T, K)`` log density of every step under every phase."""
+        return linear_gaussian_log_density(self.transition_matrix, self.input_matrix, self.scale_tril, state, wrench)
+
+    def m_step(self, regressors: Tensor, increments: Tensor, weights: Tensor) -> None:
+        """Closed-form MAP update from ``regressors (n, m + w)``, ``increments (n, m)``, ``weights (K, n)``."""
+        fit = weighted_linear_regression(regressors, increments, weights, self.prior_precision, self.prior_scale)
+        m = self.state_dim
+        eye = torch.eye(m, dtype=regressors.dtype, device=regressors.device)
+        self.transition_matrix = eye + fit.coefficients[:, :, :m]
+        self.input_matrix = torch.cat([fit.coefficients[:, :, m:], fit.intercepts[:, :, None]], -1)
+        self.scale_tril = torch.linalg.cholesky(fit.covariances)
+
+    def log_prior(self) -> Tensor:
+        """Log prior density of the current parameters (up to a constant)."""
+        eye = torch.eye(self.state_dim, dtype=self.transition_matrix.dtype, device=self.transition_matrix.device)
+        coefficients = torch.cat([self.transition_matrix - eye, self.input_matrix[:, :, :-1]], -1)
+        return linear_gaussian_log_prior(coefficients, self.covariance, self.prior_precision, self.prior_scale).sum()
+
+    def num_free_parameters(self) -> int:
+        """A_k, B_k (with offset) and the symmetric Sigma_k of every phase."""
+        m, d = self.state_dim, self.wrench_dim + 1
+        return self.num_phases * (m * m + m * d + m * (m + 1) // 2)

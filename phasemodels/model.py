@@ -1,0 +1,267 @@
+"""The input-driven autoregressive HMM of DESIGN.md section 2."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+import inference
+from inference import HMMPotentials, Posterior
+
+from .batch import DemoBatch, pad_rows
+from .demonstration import Demonstration
+from .dynamics import LinearGaussianDynamics
+from .features import FeatureFunction, TransitionFeatures, resolve_features
+from .transitions import SoftmaxTransitions
+
+
+@dataclass(frozen=True)
+class PreparedData:
+    """A batch with everything EM reuses across iterations.
+
+    Attributes:
+        batch: the padded demonstrations.
+        features: ``(N, L, D)`` transition features of every sample.
+    """
+
+    batch: DemoBatch
+    features: Tensor
+
+    @property
+    def mask(self) -> Tensor:
+        """``(N, T)`` valid steps."""
+        return self.batch.mask
+
+    @property
+    def transition_mask(self) -> Tensor:
+        """``(N, T - 1)`` valid transitions (into steps 1 .. T - 1)."""
+        return self.batch.mask[:, 1:]
+
+    @property
+    def transition_features(self) -> Tensor:
+        """``(N, T - 1, D)`` phi(z_t) of the samples that drive transitions."""
+        return self.features[:, 1 : self.batch.mask.shape[1]]
+
+
+class InputDrivenARHMM(nn.Module):
+    """Phases with linear-Gaussian AR dynamics and wrench-driven softmax transitions.
+
+    .. math::
+        s_{t+1} | s_t, a_t, \\rho_t = k \\sim N(A_k s_t + B_k a_t, \\Sigma_k), \\quad a_t = [w_t, 1]
+
+        p(\\rho_t = j | \\rho_{t-1} = i, z_t) = \\mathrm{softmax}_j(W_{ij} \\cdot \\phi(z_t))
+
+    Dimensions are taken from the first data the model sees. Fit with
+    :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
+    :func:`inference.viterbi` and :class:`inference.PhaseFilter`.
+
+    Args:
+        n_phases: number of phases K.
+        transition_features: ``"force"`` (default), ``"state"``, ``"force+state"``,
+            ``"none"`` or a callable ``phi(state, wrench, goal)``.
+        l2: precision of the L2 prior on standardised transition weights.
+        ridge: ridge on the standardised dynamics regressors (pseudo-observations).
+        covariance_floor: inverse-Wishart floor, relative to the increments' variance.
+        dtype: float64 by default.
+    """
+
+    def __init__(
+        self,
+        n_phases: int,
+        transition_features: str | FeatureFunction | TransitionFeatures = "force",
+        *,
+        l2: float = 1.0,
+        ridge: float = 1e-2,
+        covariance_floor: float = 1e-6,
+        dtype: torch.dtype = torch.float64,
+    ):
+        super().__init__()
+        if int(n_phases) != n_phases or n_phases < 1:
+            raise ValueError(f"n_phases must be a positive integer, got {n_phases!r}")
+        self.n_phases = int(n_phases)
+        self.features = resolve_features(transition_features)
+        self.l2, self.ridge, self.covariance_floor, self.dtype = l2, ridge, covariance_floor, dtype
+        self.state_names: tuple[str, ...] | None = None
+        self.wrench_names: tuple[str, ...] | None = None
+        self.dynamics: LinearGaussianDynamics | None = None
+        self.transitions: SoftmaxTransitions | None = None
+
+    # -- construction ------------------------------------------------------------------
+
+    @property
+    def num_states(self) -> int:
+        """Number of phases (the name inference uses)."""
+        return self.n_phases
+
+    @property
+    def is_built(self) -> bool:
+        """Whether the dimensions are known (after the first data or :meth:`build`)."""
+        return self.dynamics is not None
+
+    def build(self, state_names: Sequence[str], wrench_names: Sequence[str], feature_dim: int | None = None) -> "InputDrivenARHMM":
+        """Allocate parameters for a state and wrench layout (done automatically on first data)."""
+        self.state_names, self.wrench_names = tuple(state_names), tuple(wrench_names)
+        m, w = len(self.state_names), len(self.wrench_names)
+        if feature_dim is None:
+            probe = self.features(torch.zeros(1, 2, m, dtype=self.dtype), torch.zeros(1, 2, w, dtype=self.dtype), torch.zeros(1, m, dtype=self.dtype))
+            feature_dim = probe.shape[-1]
+        self.dynamics = LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)
+        self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype)
+        self.register_buffer("goal", torch.zeros(m, dtype=self.dtype))
+        return self
+
+    @property
+    def feature_names(self) -> list[str]:
+        """Names of the transition features, the constant last."""
+        self._require_built()
+        return self.features.names(self.state_names, self.wrench_names, self.transitions.feature_dim)
+
+    # -- the inference.EMModel protocol ------------------------------------------------
+
+    def prepare(self, data: Demonstration | Sequence[Demonstration] | PreparedData) -> PreparedData:
+        """Pad demonstrations into a batch and compute their transition features."""
+        if isinstance(data, PreparedData):
+            return data
+        device = self.dynamics.transition_matrix.device if self.is_built else None
+        batch = DemoBatch.from_demonstrations(data, dtype=self.dtype, device=device)
+        if not self.is_built:
+            self.build(batch.state_names, batch.wrench_names)
+        elif (batch.state_names, batch.wrench_names) != (self.state_names, self.wrench_names):
+            raise ValueError(
+                f"{batch.names[0]}: columns {batch.state_names + batch.wrench_names} do not match the model's "
+                f"{self.state_names + self.wrench_names}"
+            )
+        features = self.features(batch.state, batch.wrench, batch.goal)
+        return PreparedData(batch, features)
+
+    def initialize(self, data: PreparedData, generator: torch.Generator) -> None:
+        """Scale the priors to the data, then an M-step from k-means++ labels of velocity and wrench."""
+        batch, mask = data.batch, data.mask
+        regressors, increments = batch.regressors[mask], batch.increments[mask]
+        self.dynamics.set_prior(regressors, increments)
+        self.transitions.set_prior(data.features[:, :-1][mask])
+        self.goal = batch.goal.mean(0)
+        points = torch.cat([increments, batch.wrench[:, :-1][mask]], -1)
+        points = (points - points.mean(0)) / points.std(0).clamp_min(torch.finfo(points.dtype).tiny)
+        labels = inference.kmeans(points, self.n_phases, generator).labels
+        self.m_step(data, _hard_posterior(labels, mask, self.n_phases, self.dtype))
+
+    def potentials(self, data: PreparedData) -> HMMPotentials:
+        """Log potentials of every demonstration in ``data``."""
+        batch = data.batch
+        return HMMPotentials(
+            self.transitions.log_initial(data.features[:, 0]),
+            self.transitions.log_transition(data.transition_features),
+            self.dynamics.log_likelihood(batch.state, batch.wrench),
+            batch.mask,
+        )
+
+    def m_step(self, data: PreparedData, posterior: Posterior) -> None:
+        """Closed-form dynamics update and Newton transition update from the posteriors."""
+        batch, mask, tmask = data.batch, data.mask, data.transition_mask
+        self.dynamics.m_step(batch.regressors[mask], batch.increments[mask], posterior.gamma[mask].T)
+        self.transitions.m_step(
+            data.features[:, 0], posterior.gamma[:, 0], data.transition_features[tmask], posterior.xi[tmask]
+        )
+
+    def log_prior(self) -> Tensor:
+        """Log prior density of all parameters (what EM adds to the log-likelihood)."""
+        return self.dynamics.log_prior() + self.transitions.log_prior()
+
+    # -- conveniences --------------------------------------------------------------------
+
+    def fit(self, demos: Sequence[Demonstration], **options) -> inference.EMResult:
+        """Fit by EM (:func:`inference.fit_em`) and return its result."""
+        return inference.fit_em(self, demos, **options)
+
+    def num_free_parameters(self, count: str = "model") -> int:
+        """Free parameters for BIC/AIC.
+
+        ``"model"`` counts dynamics, covariances and softmax weights with one
+        reference class per row; ``"paper"`` is the paper's ``K^2 + 2K - 1``.
+        """
+        self._require_built()
+        if count == "paper":
+            return self.n_phases**2 + 2 * self.n_phases - 1
+        if count == "model":
+            return self.dynamics.num_free_parameters() + self.transitions.num_free_parameters()
+        raise ValueError(f"count must be 'model' or 'paper', not {count!r}")
+
+    @torch.no_grad()
+    def sample(
+        self,
+        wrench: Sequence[np.ndarray],
+        initial_state: np.ndarray,
+        generator: torch.Generator | None = None,
+        goal: np.ndarray | None = None,
+        sample_period: float = 0.01,
+    ) -> list[Demonstration]:
+        """Draw demonstrations from the model, given their wrench sequences.
+
+        The wrench is exogenous: ``wrench[n]`` is ``(L_n, w)``. The phase of step t is
+        drawn from the transition given phi(z_t), then s_{t+1} from phase dynamics.
+        ``initial_state`` is ``(m,)`` or ``(N, m)``; ``goal`` is needed by state features
+        (default: the model's ``goal``). The ``phase`` of the last sample repeats the
+        last step's.
+        """
+        self._require_built()
+        generator = generator or torch.Generator().manual_seed(0)
+        lengths = [len(w) for w in wrench]
+        num, longest, m = len(lengths), max(lengths), self.dynamics.state_dim
+        forces = torch.stack([pad_rows(torch.as_tensor(np.asarray(w), dtype=self.dtype), longest) for w in wrench])
+        state = torch.zeros(num, longest, m, dtype=self.dtype)
+        state[:, 0] = torch.as_tensor(np.asarray(initial_state), dtype=self.dtype).expand(num, m)
+        goal_t = self.goal if goal is None else torch.as_tensor(np.asarray(goal), dtype=self.dtype)
+        goal_t = goal_t.expand(num, m)
+        phases = torch.zeros(num, longest, dtype=torch.long)
+        scale_tril = self.dynamics.scale_tril
+        rows = torch.arange(num)
+        for t in range(longest - 1):
+            phi = self.features(state[:, t : t + 1], forces[:, t : t + 1], goal_t)[:, 0]
+            if t == 0:
+                logits = self.transitions.log_initial(phi)
+            else:
+                logits = self.transitions.log_transition(phi[:, None])[rows, 0, phases[:, t - 1]]
+            phases[:, t] = torch.multinomial(logits.exp(), 1, generator=generator).squeeze(-1)
+            k = phases[:, t]
+            inputs = torch.cat([forces[:, t], torch.ones(num, 1, dtype=self.dtype)], -1)
+            mean = torch.einsum("nij,nj->ni", self.dynamics.transition_matrix[k], state[:, t])
+            mean = mean + torch.einsum("nij,nj->ni", self.dynamics.input_matrix[k], inputs)
+            noise = torch.randn(num, m, 1, generator=generator, dtype=self.dtype)
+            state[:, t + 1] = mean + (scale_tril[k] @ noise).squeeze(-1)
+        phases[:, -1] = phases[:, -2]
+        demos = []
+        for n, length in enumerate(lengths):
+            labels = phases[n, :length].clone()
+            labels[-1] = labels[-2]
+            demos.append(
+                Demonstration(
+                    time=np.arange(length) * sample_period,
+                    state=state[n, :length].numpy(),
+                    wrench=forces[n, :length].numpy(),
+                    phase=labels.numpy(),
+                    name=f"sample {n}",
+                    state_names=self.state_names,
+                    wrench_names=self.wrench_names,
+                )
+            )
+        return demos
+
+    def extra_repr(self) -> str:
+        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}"
+
+    def _require_built(self) -> None:
+        if not self.is_built:
+            raise RuntimeError("the model has no parameters yet: fit it, load it, or call build() first")
+
+
+def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.dtype) -> Posterior:
+    """One-hot gamma and xi from hard labels of the valid steps."""
+    gamma = torch.zeros(*mask.shape, num_states, dtype=dtype, device=mask.device)
+    gamma[mask] = nn.functional.one_hot(labels, num_states).to(gamma.dtype)
+    xi = gamma[:, :-1, :, None] * gamma[:, 1:, None, :]
+    return Posterior(torch.zeros(mask.shape[0], dtype=gamma.dtype), gamma, xi, mask)
