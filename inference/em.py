@@ -84,7 +84,7 @@ def fit_em(
     restarts: int = 5,
     seed: int = 0,
     max_iter: int = 300,
-    tol: float = 1e-7,
+    tol: float = 1e-5,
     min_phase_weight: float = 3.0,
     method: str = "auto",
     progress: bool | None = None,

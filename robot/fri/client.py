@@ -69,7 +69,8 @@ class LinkStats:
         skipped: valid but superseded by a newer queued measurement before ``tick`` ran.
         missed: sequence numbers jumped over at acceptance (lost, malformed or arriving late).
         link_losses: times force was disabled for consecutive misses or silence.
-        resyncs: times the sequence tracking restarted (after a link loss or a run of late datagrams).
+        resyncs: times the sequence tracking restarted because for ``max_misses`` cycles only
+            older datagrams arrived (a controller that restarted its counter).
         commands: command datagrams sent.
         force_commands: commands that carried the caller's wrench.
         hold_commands: commands that held (zero wrench, measured frame).
@@ -170,7 +171,7 @@ class FRIBackend:
         self._source: tuple[str, int] | None = None
         self._pending = False
         self._newest_seq: int | None = None
-        self._late_in_a_row = 0
+        self._late_since_accept = 0
         self._last_accept_time: float | None = None
         self._first_timestamp: float | None = None
         self._force_enabled = False
@@ -198,10 +199,10 @@ class FRIBackend:
                 self._lose_link(f"no valid measurement for {self.timeout:g} s")
                 return False
             silence_limit = None
-            if self._last_accept_time is not None and self._newest_seq is not None:
+            if self._last_accept_time is not None:
                 silence_limit = self._last_accept_time + self.max_misses * self.control_period
                 if now >= silence_limit:
-                    self._lose_link(f"silent for more than {self.max_misses} cycles")
+                    self._lose_link(f"no new measurement for {self.max_misses} cycles")
                     silence_limit = None
             wake = min(deadline, silence_limit) if silence_limit is not None else deadline
             readable, _, _ = select.select([self._socket], [], [], min(wake - now, _POLL_INTERVAL))
@@ -323,9 +324,7 @@ class FRIBackend:
                     continue
                 if distance < 0:
                     self.stats.late += 1
-                    self._late_in_a_row += 1
-                    if self._late_in_a_row >= self.max_misses and candidate is None:
-                        self._lose_link(f"{self._late_in_a_row} late datagrams in a row")
+                    self._late_since_accept += 1
                     continue
             if candidate is not None:
                 skipped += 1
@@ -347,7 +346,7 @@ class FRIBackend:
         self._source = source
         self._pending = True
         self._newest_seq = measurement.send_seq
-        self._late_in_a_row = 0
+        self._late_since_accept = 0
         self._last_accept_time = time.perf_counter()
         if gap >= self.max_misses:
             self._disable_force(f"{gap} consecutive measurements missed")
@@ -359,10 +358,10 @@ class FRIBackend:
             logger.info("FRI link healthy for %d cycles: force enabled", self._healthy_run)
 
     def _lose_link(self, reason: str) -> None:
-        """Disable force and restart sequence tracking (the next valid measurement is accepted)."""
+        """Disable force; if only late datagrams came meanwhile, the controller restarted its counter: resync."""
         self._disable_force(reason)
-        if self._newest_seq is not None:
-            self._resync(reason)
+        if self._late_since_accept and self._newest_seq is not None:
+            self._resync(f"{reason}, {self._late_since_accept} older datagrams instead")
 
     def _disable_force(self, reason: str) -> None:
         """Hold from now on until ``recovery_cycles`` gap-free measurements have arrived."""
@@ -378,7 +377,7 @@ class FRIBackend:
         logger.info("FRI sequence tracking restarted: %s", reason)
         self.stats.resyncs += 1
         self._newest_seq = None
-        self._late_in_a_row = 0
+        self._late_since_accept = 0
 
     def _clamp(self, wrench: np.ndarray) -> np.ndarray:
         """Scale force and torque down (keeping direction) to ``max_force``/``max_torque``."""

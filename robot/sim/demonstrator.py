@@ -4,7 +4,7 @@ The person holds the tool (the robot in gravity compensation with its own dampin
 and pulls it with a spring-damper hand towards a moving waypoint,
 
     F_hand = K_h (x_wp(t) - x) + D_h (v_wp(t) - v) + tremor(t),
-    T_hand = K_hr log(q_wp(t) q^-1) + D_hr (w_wp(t) - w),
+    T_hand = K_hr 2 vec(q_wp(t) q^-1) + D_hr (w_wp(t) - w),
 
 where ``q_wp`` turns about z by the waypoint's twist angle. The waypoints follow a
 scene-specific plan, each segment with a minimum-jerk time profile; waypoints that
@@ -47,13 +47,7 @@ from phasemodels.demonstration import (
 )
 from phasemodels.io import save_demonstrations
 from phasemodels.orientation import quaternions_to_chart
-from robot.sim.physics import ContactParameters, Simulator
-from robot.sim.rotations import (
-    quaternion_conjugate,
-    quaternion_from_rotation_vector,
-    quaternion_multiply,
-    rotation_vector_from_quaternion,
-)
+from robot.sim.physics import ContactParameters, Simulator, orientation_error
 from robot.sim.scenes import CornerScene, HoseScene, Scene, ValleyScene, make_scene
 from robot.sim.sensor import SensorModel
 
@@ -208,44 +202,71 @@ class _HandTargets:
             tensor([p.tremor_phase for p in plans]),
         )
 
-    def at(self, time: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Waypoint position ``(B, 3)``, velocity ``(B, 3)``, twist ``(B,)`` and twist rate ``(B,)``."""
-        index = (time >= self.starts[:, 1:]).sum(1, keepdim=True)
-        start = self.starts.gather(1, index)[:, 0]
-        duration = self.durations.gather(1, index)[:, 0]
-        tau = ((time - start) / duration).clamp(0.0, 1.0)
+    def trajectory(self, times: torch.Tensor) -> "HandTrajectory":
+        """Targets at all ``times`` ``(N,)`` at once (so the time loop only indexes them)."""
+        batch = torch.arange(self.durations.shape[0], device=times.device)[None, :]
+        index = (times[:, None, None] >= self.starts[None, :, 1:]).sum(-1)  # (N, B) segment
+        start = self.starts[batch, index]
+        duration = self.durations[batch, index]
+        tau = ((times[:, None] - start) / duration).clamp(0.0, 1.0)
         profile = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
         rate = 30.0 * tau**2 * (1.0 - tau) ** 2 / duration
         rate = torch.where((tau > 0) & (tau < 1), rate, torch.zeros_like(rate))
-        first = self.waypoints.gather(1, index[..., None].expand(-1, -1, 3))[:, 0]
-        last = self.waypoints.gather(1, (index + 1)[..., None].expand(-1, -1, 3))[:, 0]
-        twist_first = self.twist.gather(1, index)[:, 0]
-        twist_last = self.twist.gather(1, index + 1)[:, 0]
-        position = first + profile[:, None] * (last - first)
-        velocity = rate[:, None] * (last - first)
-        return position, velocity, twist_first + profile * (twist_last - twist_first), rate * (twist_last - twist_first)
-
-    def tremor_force(self, time: float) -> torch.Tensor:
-        """Tremor force ``(B, 3)`` at ``time``."""
+        first, last = self.waypoints[batch, index], self.waypoints[batch, index + 1]
+        twist_first, twist_last = self.twist[batch, index], self.twist[batch, index + 1]
         frequency, amplitude, phase = self.tremor
-        return (amplitude * torch.sin(2 * math.pi * frequency * time + phase)).sum(-1)
+        tremor = (amplitude * torch.sin(2 * math.pi * frequency * times[:, None, None, None] + phase)).sum(-1)
+        half = 0.5 * (twist_first + profile * (twist_last - twist_first))[..., None]
+        zeros = torch.zeros_like(half)
+        return HandTrajectory(
+            position=first + profile[..., None] * (last - first),
+            velocity=rate[..., None] * (last - first),
+            orientation=torch.cat((zeros, zeros, torch.sin(half), torch.cos(half)), dim=-1),
+            spin=torch.cat((zeros, zeros, (rate * (twist_last - twist_first))[..., None]), dim=-1),
+            tremor=tremor,
+        )
 
 
-def _hand_wrench(targets: _HandTargets, sim: Simulator, time: float, options: DemonstratorOptions) -> torch.Tensor:
-    """The hand's wrench ``(B, 6)`` on the tool at ``time``."""
+class HandTrajectory(NamedTuple):
+    """Hand targets ``(N, B, ...)``: waypoint position and velocity, orientation (a turn
+    about z), angular velocity, and the tremor force."""
+
+    position: torch.Tensor
+    velocity: torch.Tensor
+    orientation: torch.Tensor
+    spin: torch.Tensor
+    tremor: torch.Tensor
+
+
+def _batched_trajectory(plans: Sequence[Plan], steps: int, period: float, dtype: torch.dtype) -> HandTrajectory:
+    """Hand targets ``(steps, B, ...)``, each plan evaluated on its own time grid.
+
+    Each plan is evaluated alone over its own duration (then held at its last row), so
+    that vectorised transcendental kernels (sin, cos), whose rounding can depend on an
+    element's position in the array, give a demonstration the same bits in any batch.
+    """
+    pieces = []
+    for plan in plans:
+        own_steps = min(steps, int(math.ceil((plan.durations.sum() + plan.hold) / period)) + 1)
+        piece = _HandTargets([plan], dtype, None).trajectory(torch.arange(own_steps, dtype=dtype) * period)
+        pieces.append([torch.cat((part, part[-1:].expand(steps - own_steps, *part.shape[1:])), dim=0) for part in piece])
+    return HandTrajectory(*(torch.cat(parts, dim=1) for parts in zip(*pieces)))
+
+
+def _hand_wrench(
+    targets: _HandTargets, trajectory: HandTrajectory, step: int, sim: Simulator, options: DemonstratorOptions
+) -> torch.Tensor:
+    """The hand's wrench ``(B, 6)`` on the tool at physics step ``step``."""
     state = sim.state
-    position, velocity, twist, twist_rate = targets.at(time)
-    tremor = targets.tremor_force(time)
-    force = targets.stiffness * (position - state.position) + options.hand_damping * (velocity - state.velocity) + tremor
-    axis_z = torch.zeros_like(position)
-    axis_z[:, 2] = 1.0
-    target_orientation = quaternion_from_rotation_vector(axis_z * twist[:, None])
-    error = rotation_vector_from_quaternion(
-        quaternion_multiply(target_orientation, quaternion_conjugate(state.orientation))
+    tremor = trajectory.tremor[step]
+    force = (
+        targets.stiffness * (trajectory.position[step] - state.position)
+        + options.hand_damping * (trajectory.velocity[step] - state.velocity)
+        + tremor
     )
     torque = (
-        options.hand_rotational_stiffness * error
-        + options.hand_rotational_damping * (axis_z * twist_rate[:, None] - state.angular_velocity)
+        options.hand_rotational_stiffness * orientation_error(trajectory.orientation[step], state.orientation)
+        + options.hand_rotational_damping * (trajectory.spin[step] - state.angular_velocity)
         + 0.01 * tremor
     )
     return torch.cat((force, torque), dim=-1)
@@ -361,11 +382,12 @@ def _simulate(scene: Scene, plans: Sequence[Plan], options: DemonstratorOptions)
     per_sample = int(round(options.sample_period / options.physics_period))
     end = max(float(p.durations.sum() + p.hold) for p in plans)
     samples = int(math.floor(end / options.sample_period + 1e-9)) + 1
+    steps = samples * per_sample
+    trajectory = _batched_trajectory(plans, steps, options.physics_period, dtype)
     positions, orientations, wrenches, phases = [], [], [], []
-    for step in range(samples * per_sample):
-        time = step * options.physics_period
+    for step in range(steps):
         before = sim.state
-        contact = sim.step(_hand_wrench(targets, sim, time, options))
+        contact = sim.step(_hand_wrench(targets, trajectory, step, sim, options))
         if step % per_sample == 0:
             positions.append(before.position)
             orientations.append(before.orientation)

@@ -5,7 +5,7 @@ translational stiffness (as ``k_FRI = 0`` on the LWR4+): gravity is compensated,
 the controller adds the commanded wrench and its own damping, so
 
     m dv/dt = F_cmd + F_contact - D v
-    I dw/dt = T_cmd + T_contact - D_r w - K_r log(q q_hold^-1)
+    I dw/dt = T_cmd + T_contact - D_r w - K_r e(q),   e(q) = 2 vec(q q_hold^-1)
 
 with an isotropic inertia ``I`` and base-frame angular velocity ``w``. ``K_r`` is an
 optional per-axis rotational stiffness about the start orientation (the robot holding
@@ -21,21 +21,22 @@ pushes, ``f_n = max(0, k delta + c min(1, delta / delta_c) d(delta)/dt)``; the d
 fades in over the first ``delta_c`` of penetration (as in Hunt-Crossley models) so
 that an impact does not start with a jump of ``c v``.
 
-Friction: each (run, plate) pair has an anchor point on the surface. The trial
-tangential force is a spring to the anchor plus a small damper,
-``f_t = -k_t P(p_c - a) - c_t v_t`` (``P`` projects on the plate, ``p_c`` the contact
-point, ``v_t`` its tangential velocity). If ``|f_t| <= mu f_n`` the contact sticks
-(anchor kept; creep is bounded by the spring stretch ``mu f_n / k_t``); otherwise it
-slips: ``f_t`` is scaled onto the cone, ``|f_t| = mu f_n``, and the anchor is moved
-along ``f_t`` so that the spring alone gives at most that force (and is never
-stretched further than before, so re-anchoring cannot create energy). The cone therefore holds exactly at every
-step. Out of contact the anchor follows the contact point.
+Friction: each (run, plate) pair carries a tangential spring stretch ``s``, which
+grows with the tangential velocity of the tool's material contact point ``v_t``
+(translation plus rotation, so a rolling tool does not stretch it). The trial
+tangential force is that spring plus a small damper, ``f_t = -k_t s - c_t v_t``. If
+``|f_t| <= mu f_n`` the contact sticks (creep is bounded by the spring stretch
+``mu f_n / k_t``); otherwise it slips: ``f_t`` is scaled onto the cone,
+``|f_t| = mu f_n``, and the stretch is turned along ``-f_t`` and shortened to at most
+``mu f_n / k_t`` (never lengthened, so slipping cannot create spring energy). The
+cone therefore holds exactly at every step. Out of contact the stretch is zero.
 
 Integration: semi-implicit (symplectic) Euler at ``physics_period``. Contact forces
 are evaluated at the current state, the velocity update treats the robot's own
 (linear) damping implicitly, ``v+ = (v + dt (F_cmd + F_c)/m) / (1 + dt D/m)``, and
 the position uses the new velocity, ``x+ = x + dt v+``; the orientation
-``q+ = exp(w+ dt) q``. All runs of a batch ``(B, ...)`` advance in one tensor step,
+``q+ = normalise((w+ dt / 2, 1) q)`` (exp to second order; ``|w| dt`` stays
+below 1e-2 rad here); the friction stretch ``s+ = s + dt v_t(v+, w+)``. All runs of a batch ``(B, ...)`` advance in one tensor step,
 with elementwise operations only, so a run's trajectory does not depend on the batch
 it is in.
 """
@@ -50,12 +51,12 @@ import torch
 
 from robot.sim.rotations import (
     quaternion_conjugate,
-    quaternion_from_rotation_vector,
     quaternion_multiply,
-    rotation_vector_from_quaternion,
 )
 
 INF = math.inf
+# Force (N) below which a friction trial counts as zero (avoids 0 / 0).
+_TINY_FORCE = 1e-300
 
 
 @dataclass(frozen=True)
@@ -147,30 +148,33 @@ class PlateSet:
         self.offset = as_tensor([p.offset for p in plates])
         self.friction = as_tensor([p.friction for p in plates])
         self.thickness = as_tensor([p.thickness for p in plates])
+        # Rows normal, axis_u, axis_v per plate, (P, 3, 3); bounds as (P, 2) lows and highs.
+        self.frame = torch.stack((normal, axis_u, self.axis_v), dim=1)
+        self.low = self.bounds[:, 0::2]
+        self.high = self.bounds[:, 1::2]
+        self.lever = -self.offset[:, None] * normal  # contact point relative to the tool, (P, 3)
 
     def __len__(self) -> int:
         return len(self.names)
 
     def gap(self, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Signed gap ``(B, P)`` (``-delta``, negative when penetrating) and in-bounds mask ``(B, P)``."""
-        relative = position[:, None, :] - self.origin
-        height = (relative * self.normal).sum(-1)
-        u = (relative * self.axis_u).sum(-1)
-        v = (relative * self.axis_v).sum(-1)
-        lo_u, hi_u, lo_v, hi_v = self.bounds.unbind(-1)
-        inside = (u >= lo_u) & (u <= hi_u) & (v >= lo_v) & (v <= hi_v)
-        return height - self.offset, inside
+        relative = position[:, None, None, :] - self.origin[:, None, :]
+        coordinates = (relative * self.frame).sum(-1)  # (B, P, 3): height, u, v
+        in_plane = coordinates[..., 1:]
+        inside = ((in_plane >= self.low) & (in_plane <= self.high)).all(-1)
+        return coordinates[..., 0] - self.offset, inside
 
 
 class ToolState(NamedTuple):
     """State of ``B`` runs: position ``(B, 3)``, velocity ``(B, 3)``, orientation ``(B, 4)``,
-    angular velocity ``(B, 3)`` and friction anchors ``(B, P, 3)``."""
+    angular velocity ``(B, 3)`` and friction spring stretches ``(B, P, 3)``."""
 
     position: torch.Tensor
     velocity: torch.Tensor
     orientation: torch.Tensor
     angular_velocity: torch.Tensor
-    anchor: torch.Tensor
+    stretch: torch.Tensor
 
 
 class Contact(NamedTuple):
@@ -179,8 +183,8 @@ class Contact(NamedTuple):
     ``force``/``torque`` ``(B, 3)``: total wrench of the environment on the tool
     (torque about the tool position, the sensor point); ``touching`` ``(B, P)``;
     ``normal_force`` ``(B, P)``; ``friction`` ``(B, P, 3)``; ``penetration`` ``(B, P)``
-    (zero where not touching); ``anchor`` ``(B, P, 3)``: the anchors after this
-    evaluation (stick or slip).
+    (zero where not touching); ``stretch`` ``(B, P, 3)``: the friction stretches after
+    this evaluation (kept on stick, shortened on slip, zero out of contact).
     """
 
     force: torch.Tensor
@@ -189,7 +193,7 @@ class Contact(NamedTuple):
     normal_force: torch.Tensor
     friction: torch.Tensor
     penetration: torch.Tensor
-    anchor: torch.Tensor
+    stretch: torch.Tensor
 
 
 # A scene's extra wrench (couplings such as the hose lock): (state, touching) -> (force, torque).
@@ -203,43 +207,34 @@ def evaluate_contact(
     extra: ExtraWrench | None = None,
 ) -> Contact:
     """Penalty normal force and regularised Coulomb friction of every plate at ``state``."""
-    position, velocity, _, angular_velocity, anchor = state
+    position, velocity, _, angular_velocity, stretch = state
     normal = plates.normal
     gap, inside = plates.gap(position)
     penetration = -gap
     touching = inside & (penetration > 0) & (penetration < plates.thickness)
-    lever = -plates.offset[:, None] * normal  # contact point relative to the tool, (P, 3)
-    contact_velocity = velocity[:, None, :] + torch.linalg.cross(
-        angular_velocity[:, None, :].expand(-1, len(plates), -1), lever.expand(position.shape[0], -1, -1), dim=-1
-    )
+    contact_velocity = _material_velocity(velocity, angular_velocity, plates.lever)
     normal_speed = (contact_velocity * normal).sum(-1)
     fade = torch.clamp(penetration / contact.damping_depth, 0.0, 1.0)
     normal_force = torch.clamp(contact.stiffness * penetration - contact.damping * fade * normal_speed, min=0.0)
-    normal_force = torch.where(touching, normal_force, torch.zeros_like(normal_force))
+    normal_force = normal_force * touching
 
-    contact_point = position[:, None, :] + lever
-    stretch = contact_point - anchor
-    stretch = stretch - (stretch * normal).sum(-1, keepdim=True) * normal
     tangential_velocity = contact_velocity - normal_speed[..., None] * normal
     trial = -contact.tangential_stiffness * stretch - contact.tangential_damping * tangential_velocity
     limit = plates.friction * normal_force
     magnitude = torch.linalg.vector_norm(trial, dim=-1)
-    slipping = magnitude > limit
-    scale = torch.where(slipping, limit / torch.where(slipping, magnitude, torch.ones_like(magnitude)), 1.0)
+    # limit / |trial| below one means slipping; the floor keeps 0 / 0 at 0.
+    scale = torch.clamp(limit / magnitude.clamp_min(_TINY_FORCE), max=1.0)
+    slipping = scale < 1.0
     friction = trial * scale[..., None]
-    # On slip the spring is re-anchored along -friction, never stretched further than it
-    # was (so re-anchoring cannot add spring energy) nor beyond the cone.
-    stretch_length = torch.linalg.vector_norm(stretch, dim=-1)
-    friction_length = torch.where(slipping, limit, magnitude)
-    kept = torch.minimum(stretch_length, friction_length / contact.tangential_stiffness)
-    direction = friction / torch.where(friction_length > 0, friction_length, torch.ones_like(friction_length))[..., None]
-    slipped_anchor = contact_point + kept[..., None] * direction
-    new_anchor = torch.where(slipping[..., None], slipped_anchor, anchor)
-    new_anchor = torch.where(touching[..., None], new_anchor, contact_point)
+    # On slip the stretch turns along -friction, never longer than it was (so slipping
+    # cannot add spring energy) nor than the cone allows.
+    kept = torch.minimum(torch.linalg.vector_norm(stretch, dim=-1), limit / contact.tangential_stiffness)
+    slipped = friction * (-kept / limit.clamp_min(_TINY_FORCE))[..., None]
+    new_stretch = torch.where(slipping[..., None], slipped, stretch) * touching[..., None]
 
     plate_force = normal_force[..., None] * normal + friction
     force = plate_force.sum(1)
-    torque = torch.linalg.cross(lever.expand_as(plate_force), plate_force, dim=-1).sum(1)
+    torque = torch.linalg.cross(plates.lever.expand_as(plate_force), plate_force, dim=-1).sum(1)
     if extra is not None:
         extra_force, extra_torque = extra(state, touching)
         force = force + extra_force
@@ -250,9 +245,25 @@ def evaluate_contact(
         touching=touching,
         normal_force=normal_force,
         friction=friction,
-        penetration=torch.where(touching, penetration, torch.zeros_like(penetration)),
-        anchor=new_anchor,
+        penetration=penetration * touching,
+        stretch=new_stretch,
     )
+
+
+def _material_velocity(velocity: torch.Tensor, angular_velocity: torch.Tensor, lever: torch.Tensor) -> torch.Tensor:
+    """Velocity ``(B, P, 3)`` of the tool's material points at ``lever`` ``(P, 3)``."""
+    spin = angular_velocity[:, None, :].expand(-1, lever.shape[0], -1)
+    return velocity[:, None, :] + torch.linalg.cross(spin, lever.expand_as(spin), dim=-1)
+
+
+def orientation_error(orientation: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """The robot's rotational error ``(B, 3)``: ``2 vec(q q_ref^-1)`` on the short way round.
+
+    Equal to the rotation vector ``log(q q_ref^-1)`` to second order (and the form
+    Cartesian impedance controllers commonly use); the holding torque is ``-K_r`` times it.
+    """
+    difference = quaternion_multiply(orientation, quaternion_conjugate(reference))
+    return 2.0 * difference[:, :3] * torch.where(difference[:, 3:] < 0, -1.0, 1.0)
 
 
 class Simulator:
@@ -298,13 +309,13 @@ class Simulator:
         self.physics_period = float(physics_period)
         self.hold_orientation = orientation.clone()
         self._rotational_stiffness = position.new_tensor(self.robot.rotational_stiffness)
-        anchor = position[:, None, :] - plates.offset[:, None] * plates.normal
+        self._holds_orientation = any(self.robot.rotational_stiffness)
         self.state = ToolState(
             position=position.clone(),
             velocity=torch.zeros_like(position),
             orientation=orientation.clone(),
             angular_velocity=torch.zeros_like(position),
-            anchor=anchor,
+            stretch=position.new_zeros(batch, len(plates), 3),
         )
         self.time = 0.0
         self.steps = 0
@@ -330,17 +341,21 @@ class Simulator:
         position, velocity, orientation, angular_velocity, _ = self.state
         force = command[:, :3] + contact.force
         velocity = (velocity + (dt / robot.mass) * force) / (1.0 + dt * robot.damping / robot.mass)
-        holding = rotation_vector_from_quaternion(
-            quaternion_multiply(orientation, quaternion_conjugate(self.hold_orientation))
-        )
-        torque = command[:, 3:] + contact.torque - self._rotational_stiffness * holding
+        torque = command[:, 3:] + contact.torque
+        if self._holds_orientation:
+            torque = torque - self._rotational_stiffness * orientation_error(orientation, self.hold_orientation)
         angular_velocity = (angular_velocity + (dt / robot.inertia) * torque) / (
             1.0 + dt * robot.rotational_damping / robot.inertia
         )
         position = position + dt * velocity
-        orientation = quaternion_multiply(quaternion_from_rotation_vector(angular_velocity * dt), orientation)
+        increment = torch.cat((0.5 * dt * angular_velocity, torch.ones_like(angular_velocity[:, :1])), dim=-1)
+        orientation = quaternion_multiply(increment, orientation)
         orientation = orientation / torch.linalg.vector_norm(orientation, dim=-1, keepdim=True)
-        self.state = ToolState(position, velocity, orientation, angular_velocity, contact.anchor)
+        normal = self.plates.normal
+        slide = _material_velocity(velocity, angular_velocity, self.plates.lever)
+        slide = slide - (slide * normal).sum(-1, keepdim=True) * normal
+        stretch = contact.stretch + (dt * slide) * contact.touching[..., None]
+        self.state = ToolState(position, velocity, orientation, angular_velocity, stretch)
         self.steps += 1
         self.time = self.steps * dt
         return contact

@@ -15,17 +15,11 @@ _SMALL_ANGLE = 1e-6
 
 def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product ``a * b`` of ``(..., 4)`` quaternions (scalar last)."""
-    ax, ay, az, aw = a.unbind(-1)
-    bx, by, bz, bw = b.unbind(-1)
-    return torch.stack(
-        (
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ),
-        dim=-1,
-    )
+    a_vector, a_scalar = a[..., :3], a[..., 3:]
+    b_vector, b_scalar = b[..., :3], b[..., 3:]
+    vector = a_scalar * b_vector + b_scalar * a_vector + torch.linalg.cross(a_vector, b_vector, dim=-1)
+    scalar = a_scalar * b_scalar - (a_vector * b_vector).sum(-1, keepdim=True)
+    return torch.cat((vector, scalar), dim=-1)
 
 
 def quaternion_conjugate(q: torch.Tensor) -> torch.Tensor:

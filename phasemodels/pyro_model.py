@@ -1,0 +1,401 @@
+"""The input-driven AR-HMM as a Pyro model, written from the densities EM uses.
+
+The phases are marginalised exactly: the per-step log densities of
+:func:`~phasemodels.dynamics.linear_gaussian_log_density`,
+:func:`~phasemodels.transitions.softmax_log_initial` and
+:func:`~phasemodels.transitions.softmax_log_transition` enter Pyro's
+:class:`~pyro.distributions.DiscreteHMM` (a parallel reduction over time), so the
+Pyro model and the exact forward pass cannot disagree.
+
+Pyro sites live in standardised units, so that one optimiser step size suits all
+of them (a velocity of 4e-4 m per step and a logit weight of 10 are both O(1)
+there):
+
+==================== ============== =====================================================
+site                 shape          meaning
+==================== ============== =====================================================
+``coefficients``     (K, m, m + w)  [A_k - I, B_k without offset], per increment std / regressor std
+``offset``           (K, m)         increment at the data's mean regressor, centred and in increment stds
+``noise_scale``      (K, m)         standard deviations of Sigma_k, in increment stds
+``noise_correlation`` (K, m, m)     Cholesky factor of Sigma_k's correlation (absent when m = 1)
+``initial_weights``  (K - 1, D)     W0[1:] times the feature stds (W0[0] = 0 is the reference)
+``transition_weights`` (K, K - 1, D) off-diagonal W[i, j] times the feature stds (W[i, i] = 0)
+==================== ============== =====================================================
+
+Physical values come back keyed like ``InputDrivenARHMM.state_dict()``
+(``"dynamics.transition_matrix"``, ...), so that they can be loaded into the model
+and everything downstream (posteriors, model files) works after SVI.
+
+DiscreteHMM's ``initial_logits`` is the phase *before* the first observed step;
+the input-driven initial distribution therefore fills every row of the first
+step's transition logits, and the initial logits are uniform.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.distributions import constraints
+from pyro.distributions.util import broadcast_shape
+from pyro.ops.indexing import Vindex
+from torch import Tensor, nn
+
+from inference import HMMPotentials
+
+from .dynamics import linear_gaussian_log_density
+from .model import InputDrivenARHMM, PreparedData
+from .transitions import softmax_log_initial, softmax_log_transition
+
+STATE_KEYS = (
+    "dynamics.transition_matrix",
+    "dynamics.input_matrix",
+    "dynamics.scale_tril",
+    "transitions.initial_weights",
+    "transitions.transition_weights",
+)
+"""The model's buffers that the Pyro sites determine (``state_dict`` keys)."""
+
+OFFSET_PRIOR_SCALE = 10.0  # increment stds: the offset prior is weak (EM's is flat)
+NOISE_PRIOR_SCALE = 1.0  # increment stds: no phase is noisier than all increments together
+
+
+class LogDensity(dist.TorchDistribution):
+    """A "distribution" over a dummy value whose ``log_prob`` is a given tensor.
+
+    It lets precomputed per-step log densities ``(..., K)`` act as DiscreteHMM's
+    observation distribution: DiscreteHMM evaluates ``log_prob`` on the value
+    unsqueezed against the phase dimension, which broadcasts to the tensor.
+    """
+
+    arg_constraints: dict = {}
+    support = constraints.real
+
+    def __init__(self, log_density: Tensor, validate_args: bool | None = None):
+        self.log_density = log_density
+        super().__init__(batch_shape=log_density.shape, event_shape=torch.Size(), validate_args=validate_args)
+
+    def expand(self, batch_shape, _instance=None):
+        return LogDensity(self.log_density.expand(batch_shape), validate_args=False)
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        return self.log_density.expand(broadcast_shape(value.shape, self.log_density.shape))
+
+
+@dataclass(frozen=True)
+class SiteScales:
+    """Data statistics that define the standardised site units.
+
+    Attributes:
+        regressor_mean, regressor_scale: ``(m + w,)`` mean and std of ``[s_t, w_t]`` over valid steps.
+        increment_mean, increment_scale: ``(m,)`` mean and std of ``s_{t+1} - s_t``.
+        feature_scale: ``(D,)`` std of the transition features (1 for the constant and constant features).
+    """
+
+    regressor_mean: Tensor
+    regressor_scale: Tensor
+    increment_mean: Tensor
+    increment_scale: Tensor
+    feature_scale: Tensor
+
+    @classmethod
+    def from_data(cls, data: PreparedData) -> "SiteScales":
+        """Statistics of the valid steps of ``data`` (the samples EM's priors are scaled by)."""
+        batch, mask = data.batch, data.mask
+        regressors, increments = batch.regressors[mask], batch.increments[mask]
+        features = data.features[:, :-1][mask]
+        tiny = torch.finfo(regressors.dtype).tiny
+        feature_scale = features.std(0)
+        feature_scale = torch.where(feature_scale > 0, feature_scale, torch.ones_like(feature_scale))
+        feature_scale[-1] = 1.0
+        return cls(
+            regressors.mean(0),
+            regressors.std(0).clamp_min(tiny),
+            increments.mean(0),
+            increments.std(0).clamp_min(tiny),
+            feature_scale,
+        )
+
+
+class ARHMMPyroModel:
+    """A Pyro model of an :class:`InputDrivenARHMM` on one prepared batch.
+
+    Calling the object (no arguments) runs the Pyro model: parameter sites, then
+    one ``"observations"`` site per demonstration, a DiscreteHMM whose
+    ``log_prob`` is the exact log marginal likelihood with the phases summed out.
+
+    Args:
+        model: a built model; its buffers are the initial values (and the fixed
+            values of :meth:`enumerated_model`).
+        data: ``model.prepare(demos)``.
+        bayesian: ``False``: sites are ``pyro.param`` initialised from the buffers,
+            plus ``pyro.factor("log_prior", ...)`` with EM's own log prior, so the
+            log joint is exactly EM's objective. ``True``: sites are ``pyro.sample``
+            from ``priors``.
+        priors: ``None`` for :meth:`default_priors`; a mapping from site name to a
+            distribution (with the site's full shape as event shape) replacing some
+            of them; or ``"em"`` for flat sites plus EM's (improper) log prior as a factor.
+    """
+
+    def __init__(
+        self,
+        model: InputDrivenARHMM,
+        data: PreparedData,
+        bayesian: bool = False,
+        priors: Mapping[str, dist.Distribution] | str | None = None,
+    ):
+        if not model.is_built:
+            raise ValueError("the model has no parameters yet: call model.prepare(demos) or build() first")
+        if isinstance(priors, str) and priors != "em":
+            raise ValueError(f"priors must be None, 'em' or a mapping of site names to distributions, not {priors!r}")
+        self.model, self.data, self.bayesian = model, data, bayesian
+        self.scales = SiteScales.from_data(data)
+        self.site_shapes = self._site_shapes()
+        self.priors = self._resolve_priors(priors)
+
+    # -- the Pyro models ------------------------------------------------------------------
+
+    def __call__(self) -> None:
+        """The Pyro model: parameters, then the exact marginal likelihood of every demonstration."""
+        sites = self._parameter_sites()
+        state = self.state_from_sites(sites)
+        if not self.bayesian or self.priors is None:
+            pyro.factor("log_prior", em_log_prior(self.model, state))
+        potentials = self.potentials(state)
+        log_initial, log_transition, log_likelihood, mask = potentials
+        num_chains, num_steps, num_states = log_likelihood.shape
+        first = log_initial[:, None, None, :].expand(num_chains, 1, num_states, num_states)
+        hmm = dist.DiscreteHMM(
+            torch.zeros(num_states, dtype=log_likelihood.dtype, device=log_likelihood.device),
+            torch.cat([first, log_transition], 1),
+            LogDensity(log_likelihood),
+        )
+        with pyro.plate("demos", num_chains, dim=-1):
+            pyro.sample("observations", hmm, obs=log_likelihood.new_zeros(num_chains, num_steps))
+
+    def enumerated_model(self) -> None:
+        """The same chain with explicit phase sites ``phase_0 .. phase_{T-1}`` at the buffers' values.
+
+        Slow (one site per step, use T of tens); for ``infer_discrete`` and
+        ``TraceEnum_ELBO``, which check the marginal model against an independent
+        formulation.
+        """
+        log_initial, log_transition, log_likelihood, _ = self.potentials(self.buffer_state())
+        num_chains, num_steps, _ = log_likelihood.shape
+        chains = torch.arange(num_chains, device=log_likelihood.device)
+        dummy = log_likelihood.new_zeros(num_chains)
+        with pyro.plate("demos", num_chains, dim=-1):
+            phase = None
+            for t in pyro.markov(range(num_steps)):
+                logits = log_initial if t == 0 else Vindex(log_transition[:, t - 1])[chains, phase]
+                phase = pyro.sample(f"phase_{t}", dist.Categorical(logits=logits), infer={"enumerate": "parallel"})
+                pyro.sample(f"observation_{t}", LogDensity(Vindex(log_likelihood[:, t])[chains, phase]), obs=dummy)
+
+    def potentials(self, state: Mapping[str, Tensor]) -> HMMPotentials:
+        """Log potentials of the batch under physical parameters ``state``, padding neutral.
+
+        Padded steps get log-likelihood 0 and uniform transitions, so they change
+        neither the marginal likelihood nor the most likely path of the valid steps.
+        """
+        batch, mask = self.data.batch, self.data.mask
+        log_likelihood = linear_gaussian_log_density(
+            state["dynamics.transition_matrix"],
+            state["dynamics.input_matrix"],
+            state["dynamics.scale_tril"],
+            batch.state,
+            batch.wrench,
+        )
+        log_initial = softmax_log_initial(state["transitions.initial_weights"], self.data.features[:, 0])
+        log_transition = softmax_log_transition(state["transitions.transition_weights"], self.data.transition_features)
+        zero = log_likelihood.new_zeros(())
+        return HMMPotentials(
+            log_initial,
+            torch.where(self.data.transition_mask[:, :, None, None], log_transition, zero),
+            torch.where(mask[:, :, None], log_likelihood, zero),
+            mask,
+        )
+
+    # -- priors ------------------------------------------------------------------------------
+
+    def default_priors(self) -> dict[str, dist.Distribution]:
+        """Weakly informative priors in site units, matched to EM's where EM's are proper.
+
+        * ``coefficients``: Normal(0, 1/sqrt(ridge)), EM's ridge prior with Sigma at the increments' variance;
+        * ``offset``: Normal(0, 10) (EM's is flat);
+        * ``noise_scale``: HalfNormal(1); ``noise_correlation``: LKJ-Cholesky(concentration 1);
+        * weights: Normal(0, 1/sqrt(l2)), exactly EM's L2 prior on standardised features.
+        """
+        like = self.scales.regressor_mean
+        shapes = self.site_shapes
+
+        def normal(name: str, scale: float) -> dist.Distribution:
+            return dist.Normal(like.new_zeros(()), like.new_tensor(scale)).expand(shapes[name]).to_event(len(shapes[name]))
+
+        priors = {
+            "coefficients": normal("coefficients", 1.0 / math.sqrt(self.model.ridge)),
+            "offset": normal("offset", OFFSET_PRIOR_SCALE),
+            "noise_scale": dist.HalfNormal(like.new_tensor(NOISE_PRIOR_SCALE)).expand(shapes["noise_scale"]).to_event(2),
+            "initial_weights": normal("initial_weights", 1.0 / math.sqrt(self.model.l2)),
+            "transition_weights": normal("transition_weights", 1.0 / math.sqrt(self.model.l2)),
+        }
+        if "noise_correlation" in shapes:
+            num_phases, dim = shapes["noise_correlation"][:2]
+            priors["noise_correlation"] = dist.LKJCholesky(dim, like.new_tensor(1.0)).expand((num_phases,)).to_event(1)
+        return priors
+
+    def _resolve_priors(self, priors) -> dict[str, dist.Distribution] | None:
+        if priors == "em":
+            return None
+        resolved = self.default_priors()
+        for name, prior in (priors or {}).items():
+            if name not in resolved:
+                raise ValueError(f"priors: unknown site {name!r}; the sites are {sorted(resolved)}")
+            if tuple(prior.batch_shape + prior.event_shape) != self.site_shapes[name] or prior.batch_shape:
+                raise ValueError(
+                    f"priors[{name!r}] must have event shape {self.site_shapes[name]} and no batch shape, "
+                    f"got batch {tuple(prior.batch_shape)} and event {tuple(prior.event_shape)}"
+                )
+            resolved[name] = prior
+        return resolved
+
+    # -- sites <-> physical parameters ---------------------------------------------------
+
+    def _site_shapes(self) -> dict[str, tuple[int, ...]]:
+        dyn, tr = self.model.dynamics, self.model.transitions
+        k, m, p, d = dyn.num_phases, dyn.state_dim, dyn.state_dim + dyn.wrench_dim, tr.feature_dim
+        shapes = {
+            "coefficients": (k, m, p),
+            "offset": (k, m),
+            "noise_scale": (k, m),
+            "noise_correlation": (k, m, m),
+            "initial_weights": (k - 1, d),
+            "transition_weights": (k, k - 1, d),
+        }
+        if m == 1:
+            del shapes["noise_correlation"]
+        return shapes
+
+    def _parameter_sites(self) -> dict[str, Tensor]:
+        initial = self.initial_sites()
+        sites = {}
+        for name, value in initial.items():
+            support = SITE_SUPPORTS[name]
+            if not self.bayesian:
+                sites[name] = pyro.param(name, value, constraint=support)
+            elif self.priors is None:
+                sites[name] = pyro.sample(name, dist.ImproperUniform(support, (), value.shape))
+            else:
+                sites[name] = pyro.sample(name, self.priors[name])
+        return sites
+
+    def buffer_state(self) -> dict[str, Tensor]:
+        """The model's current physical parameters, keyed like its ``state_dict``."""
+        state = self.model.state_dict()
+        return {key: state[key] for key in STATE_KEYS}
+
+    def initial_sites(self) -> dict[str, Tensor]:
+        """Site values equivalent to the model's current buffers (the initialisation of SVI).
+
+        The weights are shifted so that the reference entries are zero, which
+        leaves every softmax unchanged.
+        """
+        dyn, tr, scales = self.model.dynamics, self.model.transitions, self.scales
+        m = dyn.state_dim
+        eye = torch.eye(m, dtype=dyn.transition_matrix.dtype, device=dyn.transition_matrix.device)
+        physical = torch.cat([dyn.transition_matrix - eye, dyn.input_matrix[:, :, :-1]], -1)
+        centred_offset = dyn.input_matrix[:, :, -1] + physical @ scales.regressor_mean
+        covariance = dyn.covariance / (scales.increment_scale[:, None] * scales.increment_scale[None, :])
+        noise_scale = torch.diagonal(covariance, dim1=-2, dim2=-1).sqrt()
+        sites = {
+            "coefficients": physical * scales.regressor_scale / scales.increment_scale[:, None],
+            "offset": (centred_offset - scales.increment_mean) / scales.increment_scale,
+            "noise_scale": noise_scale,
+            "noise_correlation": torch.linalg.cholesky(covariance) / noise_scale[:, :, None],
+        }
+        if m == 1:
+            del sites["noise_correlation"]
+        initial = tr.initial_weights - tr.initial_weights[:1]
+        k = tr.num_phases
+        diagonal = tr.transition_weights[torch.arange(k), torch.arange(k)]
+        transition = tr.transition_weights - diagonal[:, None, :]
+        off_diagonal = ~torch.eye(k, dtype=torch.bool, device=transition.device)
+        sites["initial_weights"] = initial[1:] * scales.feature_scale
+        sites["transition_weights"] = transition[off_diagonal].reshape(k, k - 1, -1) * scales.feature_scale
+        return sites
+
+    def state_from_sites(self, sites: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Physical parameters (``state_dict`` keys) from site values; differentiable."""
+        scales = self.scales
+        coefficients = sites["coefficients"]
+        m = coefficients.shape[-2]
+        physical = coefficients * scales.increment_scale[:, None] / scales.regressor_scale
+        centred_offset = scales.increment_mean + scales.increment_scale * sites["offset"]
+        offset = centred_offset - physical @ scales.regressor_mean
+        eye = torch.eye(m, dtype=coefficients.dtype, device=coefficients.device)
+        correlation = sites["noise_correlation"] if m > 1 else torch.ones_like(sites["noise_scale"][..., None])
+        scale_tril = scales.increment_scale[:, None] * sites["noise_scale"][..., None] * correlation
+        initial = sites["initial_weights"] / scales.feature_scale
+        transition = sites["transition_weights"] / scales.feature_scale
+        return {
+            "dynamics.transition_matrix": eye + physical[..., :m],
+            "dynamics.input_matrix": torch.cat([physical[..., m:], offset[..., None]], -1),
+            "dynamics.scale_tril": scale_tril,
+            "transitions.initial_weights": torch.cat([torch.zeros_like(initial[:1]), initial], 0),
+            "transitions.transition_weights": _insert_diagonal_zeros(transition),
+        }
+
+    def load(self, state: Mapping[str, Tensor]) -> None:
+        """Write physical parameters (``state_dict`` keys, e.g. a posterior mean) into the model."""
+        load_state(self.model, state)
+
+
+SITE_SUPPORTS = {
+    "coefficients": constraints.real,
+    "offset": constraints.real,
+    "noise_scale": constraints.positive,
+    "noise_correlation": constraints.corr_cholesky,
+    "initial_weights": constraints.real,
+    "transition_weights": constraints.real,
+}
+
+
+def load_state(model: nn.Module, state: Mapping[str, Tensor]) -> None:
+    """Replace some of ``model``'s buffers (``state_dict`` keys) by detached copies of ``state``."""
+    full = model.state_dict()
+    unknown = set(state) - set(full)
+    if unknown:
+        raise ValueError(f"state has keys the model does not: {sorted(unknown)}")
+    full.update({key: value.detach().clone() for key, value in state.items()})
+    model.load_state_dict(full)
+
+
+def em_log_prior(model: nn.Module, state: Mapping[str, Tensor]) -> Tensor:
+    """``model.log_prior()`` evaluated at the physical parameters ``state`` (differentiably)."""
+    holder = _LogPrior(model)
+    return torch.func.functional_call(holder, {f"model.{key}": value for key, value in state.items()}, ())
+
+
+class _LogPrior(nn.Module):
+    """Holds a model so that ``functional_call`` can swap its buffers while calling ``log_prior``."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self) -> Tensor:
+        return self.model.log_prior()
+
+
+def _insert_diagonal_zeros(off_diagonal: Tensor) -> Tensor:
+    """``(K, K, D)`` from the off-diagonal entries ``(K, K - 1, D)`` (row i without column i)."""
+    k = off_diagonal.shape[-3]
+    padded = torch.cat([off_diagonal, torch.zeros_like(off_diagonal[:, :1])], -2)  # column K - 1 is the zero
+    rows = torch.arange(k, device=off_diagonal.device)[:, None]
+    cols = torch.arange(k, device=off_diagonal.device)[None, :]
+    index = torch.where(cols < rows, cols, torch.where(cols == rows, k - 1, cols - 1))
+    return padded[rows, index]
+
