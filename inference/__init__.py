@@ -7,10 +7,11 @@ potentials (:class:`HMMPotentials`) and weighted M-steps, and receive posteriors
 from .em import EMModel, EMResult, fit_em, reseed_dead_phases
 from .kmeans import KMeansResult, kmeans
 from .messages import filter_predict, filter_update, forward_backward, forward_filter, log_partition, most_likely_path
+from .online import OnlineModel, PhaseFilter
 from .queries import filtered, posterior, viterbi
 from .potentials import Filtered, HMMPotentials, Posterior
 from .regression import LinearGaussianFit, linear_gaussian_log_prior, weighted_linear_regression
-from .softmax_regression import SoftmaxFit, fit_softmax_regression, softmax_objective
+from .softmax_regression import SoftmaxFit, fit_softmax_regression, masked_log_softmax, softmax_objective
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
 
 __all__ = [
@@ -22,6 +23,8 @@ __all__ = [
     "KMeansResult",
     "LikelihoodDecreaseWarning",
     "LinearGaussianFit",
+    "OnlineModel",
+    "PhaseFilter",
     "Posterior",
     "SoftmaxFit",
     "filter_predict",
@@ -34,6 +37,7 @@ __all__ = [
     "kmeans",
     "linear_gaussian_log_prior",
     "log_partition",
+    "masked_log_softmax",
     "most_likely_path",
     "posterior",
     "reseed_dead_phases",

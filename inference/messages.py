@@ -62,7 +62,8 @@ def forward_filter(potentials: HMMPotentials) -> Filtered:
     steps repeat the last valid probabilities.
     """
     potentials.validate()
-    log_initial, log_transition, log_likelihood, mask = potentials
+    log_initial, log_transition, log_likelihood, mask, early = potentials
+    late = log_likelihood if early is None else log_likelihood - early
     num_steps = log_likelihood.shape[1]
     predicted = torch.empty_like(log_likelihood)
     filtered = torch.empty_like(log_likelihood)
@@ -72,7 +73,11 @@ def forward_filter(potentials: HMMPotentials) -> Filtered:
         if t > 0:
             step = filter_predict(log_filtered, log_transition[:, t - 1])
             log_predicted = torch.where(mask[:, t, None], step, log_filtered)
-        log_filtered_new, increment = filter_update(log_predicted, log_likelihood[:, t])
+        increment = torch.zeros_like(log_norm)
+        if early is not None:
+            log_predicted, increment = filter_update(log_predicted, early[:, t])
+        log_filtered_new, late_increment = filter_update(log_predicted, late[:, t])
+        increment = increment + late_increment
         valid = mask[:, t]
         log_filtered = log_filtered_new if t == 0 else torch.where(valid[:, None], log_filtered_new, log_filtered)
         log_norm = log_norm + torch.where(valid, increment, torch.zeros_like(increment))
@@ -101,7 +106,7 @@ def most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
         probability of each path jointly with the observations.
     """
     potentials.validate()
-    log_initial, log_transition, log_likelihood, mask = potentials
+    log_initial, log_transition, log_likelihood, mask, _ = potentials
     num_chains, num_steps, num_states = log_likelihood.shape
     score = log_initial + log_likelihood[:, 0]
     backpointers = torch.zeros(num_chains, num_steps, num_states, dtype=torch.long, device=mask.device)
@@ -123,7 +128,7 @@ def most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
 def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
     from .kernels import scaled_forward_backward
 
-    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials)
+    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
     if log_likelihood.device.type != "cpu" or log_likelihood.dtype != torch.float64:
         raise ValueError("the kernel smoother needs float64 tensors on the CPU; use method='scan'")
     initial_shift = _safe_amax(log_initial, (-1,))
@@ -149,7 +154,7 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
     failed = torch.isnan(log_scale)
     if failed.any():
         index = failed.nonzero().squeeze(-1)
-        subset = HMMPotentials(*(p[index] for p in (log_initial, log_transition, log_likelihood, mask)))
+        subset = HMMPotentials(log_initial[index], log_transition[index], log_likelihood[index], mask[index])
         rescue = _scan_forward_backward(subset)
         gamma[index], xi[index] = rescue.gamma, rescue.xi
         log_likelihood_total[index] = rescue.log_likelihood
@@ -157,7 +162,7 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
 
 
 def _scan_forward_backward(potentials: HMMPotentials) -> Posterior:
-    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials)
+    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
     with torch.enable_grad():
         log_initial = log_initial.requires_grad_()
         log_transition = log_transition.requires_grad_()

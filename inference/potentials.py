@@ -20,12 +20,16 @@ class HMMPotentials(NamedTuple):
             log p(rho_t = j | rho_{t-1} = i).
         log_likelihood: ``(N, T, K)`` log density of step ``t``'s observation given rho_t.
         mask: ``(N, T)`` bool, True on valid steps.
+        log_early_likelihood: optional ``(N, T, K)`` part of ``log_likelihood`` that is
+            observed when step t begins (before its outcome); online filtering
+            conditions on it first. ``None`` means nothing of the step is known early.
     """
 
     log_initial: Tensor
     log_transition: Tensor
     log_likelihood: Tensor
     mask: Tensor
+    log_early_likelihood: Tensor | None = None
 
     @property
     def lengths(self) -> Tensor:
@@ -83,9 +87,10 @@ class Filtered(NamedTuple):
 
     Attributes:
         log_likelihood: ``(N,)`` log marginal likelihood (same value as the smoother's).
-        predicted: ``(N, T, K)`` p(rho_t | observations before step t's), what an
-            online controller must act on.
-        filtered: ``(N, T, K)`` p(rho_t | observations up to and including step t's).
+        predicted: ``(N, T, K)`` p(rho_t | what is observed when step t begins): the
+            transition from the past plus the step's early observation; what an online
+            controller must act on.
+        filtered: ``(N, T, K)`` p(rho_t | observations up to and including step t's outcome).
         mask: ``(N, T)`` valid steps.
     """
 

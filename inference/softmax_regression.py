@@ -35,11 +35,20 @@ class SoftmaxFit(NamedTuple):
     converged: bool
 
 
-def softmax_objective(weights: Tensor, features: Tensor, counts: Tensor, precision: Tensor) -> Tensor:
-    """``(R,)`` penalised expected log-likelihood of each row."""
-    log_probs = torch.log_softmax(torch.einsum("rkd,nd->rnk", weights, features), -1)
+def softmax_objective(
+    weights: Tensor, features: Tensor, counts: Tensor, precision: Tensor, allowed: Tensor | None = None
+) -> Tensor:
+    """``(R,)`` penalised expected log-likelihood of each row (classes outside ``allowed`` have probability 0)."""
+    log_probs = masked_log_softmax(torch.einsum("rkd,nd->rnk", weights, features), allowed)
     fit = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs)).sum((-2, -1))
     return fit - 0.5 * (precision * weights.square()).sum((-2, -1))
+
+
+def masked_log_softmax(logits: Tensor, allowed: Tensor | None) -> Tensor:
+    """Log-softmax over the last dimension with structural zeros where ``allowed`` (broadcast) is False."""
+    if allowed is None:
+        return torch.log_softmax(logits, -1)
+    return torch.log_softmax(logits.masked_fill(~allowed, -torch.inf), -1)
 
 
 def fit_softmax_regression(
@@ -48,6 +57,7 @@ def fit_softmax_regression(
     initial_weights: Tensor,
     reference: Tensor,
     precision: Tensor,
+    allowed: Tensor | None = None,
     tol: float = 1e-10,
     max_iter: int = 100,
 ) -> SoftmaxFit:
@@ -55,41 +65,50 @@ def fit_softmax_regression(
 
     Args:
         features: ``(n, D)`` inputs phi_n.
-        counts: ``(R, n, K)`` non-negative soft class counts (e.g. expected transitions).
+        counts: ``(R, n, K)`` non-negative soft class counts (e.g. expected transitions);
+            zero wherever a class is not allowed.
         initial_weights: ``(R, K, D)`` starting point (warm start from the last M-step).
         reference: ``(R,)`` long, the class of each row fixed at zero.
         precision: ``(D,)`` L2 prior precision per feature; positive keeps separable data finite.
+        allowed: ``(R, K)`` bool, classes each row may reach (default all); the weights of
+            the others stay zero.
         tol: stop when every row's Newton decrement is below ``tol * (1 + |objective|)``.
         max_iter: at most this many Newton steps.
     """
     num_rows, num_classes, dim = initial_weights.shape
-    classes = torch.arange(num_classes, device=features.device)
-    free = (classes[None, :] != reference[:, None]).nonzero()[:, 1].reshape(num_rows, num_classes - 1)
-    weights = initial_weights.clone()
-    weights[torch.arange(num_rows), reference] = 0.0
-    objective = softmax_objective(weights, features, counts, precision)
+    if allowed is None:
+        allowed = torch.ones(num_rows, num_classes, dtype=torch.bool, device=features.device)
+    rows = torch.arange(num_rows, device=features.device)
+    free = allowed.clone()
+    free[rows, reference] = False
+    row_mask = allowed[:, None, :]
+    weights = initial_weights * free[..., None]
+    objective = softmax_objective(weights, features, counts, precision, row_mask)
     totals = counts.sum(-1)  # (R, n)
+    free_flat = free[..., None].expand(-1, -1, dim).reshape(num_rows, -1)
     converged = False
     iteration = 0
     for iteration in range(1, max_iter + 1):
-        probs = torch.softmax(torch.einsum("rkd,nd->rnk", weights, features), -1)
+        probs = masked_log_softmax(torch.einsum("rkd,nd->rnk", weights, features), row_mask).exp()
         residual = counts - totals[..., None] * probs
-        gradient = torch.einsum("rnk,nd->rkd", residual, features) - precision * weights
-        gradient_free = gradient.gather(1, free[..., None].expand(-1, -1, dim)).reshape(num_rows, -1)
-        hessian = _negative_hessian(features, probs.gather(2, free[:, None, :].expand(-1, features.shape[0], -1)), totals, precision)
-        step = torch.cholesky_solve(gradient_free[..., None], torch.linalg.cholesky(hessian)).squeeze(-1)
-        decrement = (gradient_free * step).sum(-1)
+        gradient = (torch.einsum("rnk,nd->rkd", residual, features) - precision * weights).reshape(num_rows, -1)
+        gradient = gradient * free_flat
+        hessian = _negative_hessian(features, probs, totals, precision)
+        # Fixed entries get an identity block, so their step is exactly zero.
+        fixed = ~free_flat
+        hessian = hessian.masked_fill(fixed[:, :, None] | fixed[:, None, :], 0.0) + torch.diag_embed(fixed.to(hessian.dtype))
+        step = torch.cholesky_solve(gradient[..., None], torch.linalg.cholesky(hessian)).squeeze(-1)
+        decrement = (gradient * step).sum(-1)
         if bool((decrement <= tol * (1 + objective.abs())).all()):
             converged = True
             break
-        step_full = torch.zeros_like(weights)
-        step_full.scatter_(1, free[..., None].expand(-1, -1, dim), step.reshape(num_rows, -1, dim))
+        step_full = step.reshape(num_rows, num_classes, dim)
         size = torch.ones(num_rows, dtype=weights.dtype, device=weights.device)
         accepted = torch.zeros(num_rows, dtype=torch.bool, device=weights.device)
         candidate_objective = objective
         for _ in range(40):
             candidate = weights + size[:, None, None] * step_full
-            candidate_objective = softmax_objective(candidate, features, counts, precision)
+            candidate_objective = softmax_objective(candidate, features, counts, precision, row_mask)
             accepted = candidate_objective >= objective
             if bool(accepted.all()):
                 break
@@ -99,19 +118,19 @@ def fit_softmax_regression(
     return SoftmaxFit(weights, objective, iteration, converged)
 
 
-def _negative_hessian(features: Tensor, free_probs: Tensor, totals: Tensor, precision: Tensor) -> Tensor:
-    """``(R, F*D, F*D)`` negative Hessian over the free classes, accumulated in chunks of samples."""
-    num_rows, num_samples, num_free = free_probs.shape
+def _negative_hessian(features: Tensor, probs: Tensor, totals: Tensor, precision: Tensor) -> Tensor:
+    """``(R, K*D, K*D)`` negative Hessian of the objective, accumulated in chunks of samples."""
+    num_rows, num_samples, num_classes = probs.shape
     dim = features.shape[1]
-    accumulated = torch.zeros(num_rows, num_free * num_free, dim * dim, dtype=features.dtype, device=features.device)
+    accumulated = torch.zeros(num_rows, num_classes * num_classes, dim * dim, dtype=features.dtype, device=features.device)
     for start in range(0, num_samples, _CHUNK):
         stop = min(start + _CHUNK, num_samples)
-        p = free_probs[:, start:stop]
+        p = probs[:, start:stop]
         curvature = torch.diag_embed(p) - p[..., :, None] * p[..., None, :]
         curvature = (totals[:, start:stop, None, None] * curvature).reshape(num_rows, stop - start, -1)
         phi = features[start:stop]
         outer = (phi[:, :, None] * phi[:, None, :]).reshape(stop - start, -1)
         accumulated += curvature.transpose(1, 2) @ outer
-    hessian = accumulated.reshape(num_rows, num_free, num_free, dim, dim).permute(0, 1, 3, 2, 4)
-    hessian = hessian.reshape(num_rows, num_free * dim, num_free * dim)
-    return hessian + torch.diag(precision.repeat(num_free))
+    hessian = accumulated.reshape(num_rows, num_classes, num_classes, dim, dim).permute(0, 1, 3, 2, 4)
+    hessian = hessian.reshape(num_rows, num_classes * dim, num_classes * dim)
+    return hessian + torch.diag(precision.repeat(num_classes))

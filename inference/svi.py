@@ -55,7 +55,7 @@ class SVIResult:
         posterior_samples: ``(S, ...)`` draws of every parameter from the guide
             (``state_dict`` keys); the one MAP point for ``"map"``.
         guide: the fitted guide (its parameters are in Pyro's param store).
-        seconds_per_step: wall time of one SVI step.
+        seconds_per_step: wall time of one SVI step (after the first, which builds the guide).
     """
 
     elbo: list[float]
@@ -132,10 +132,12 @@ def fit_svi(
     with tqdm(range(steps), disable=not show, desc=f"SVI ({guide if isinstance(guide, str) else 'guide'})", leave=False) as bar:
         for _ in bar:
             elbo.append(-svi.step())
+            if len(elbo) == 1:  # the first step builds the guide and the optimiser: not a typical step
+                started = time.perf_counter()
             if not torch.isfinite(torch.tensor(elbo[-1])):
                 raise FloatingPointError(f"SVI's ELBO became {elbo[-1]} at step {len(elbo)}")
             bar.set_postfix(elbo=f"{elbo[-1]:.6g}", refresh=False)
-    seconds_per_step = (time.perf_counter() - started) / steps
+    seconds_per_step = (time.perf_counter() - started) / max(steps - 1, 1)
     num_draws = 1 if guide == "map" else num_posterior_samples
     samples = _draw(fitted_guide, target, num_draws)
     params = {key: value.mean(0) for key, value in samples.items()}

@@ -67,16 +67,6 @@ class DemoBatch:
         """``(N,)`` valid steps per demonstration."""
         return self.mask.sum(-1)
 
-    @property
-    def regressors(self) -> Tensor:
-        """``(N, T, m + w)`` the dynamics inputs ``[s_t, w_t]`` of every step."""
-        return torch.cat([self.state[:, :-1], self.wrench[:, :-1]], -1)
-
-    @property
-    def increments(self) -> Tensor:
-        """``(N, T, m)`` state increments ``s_{t+1} - s_t``."""
-        return self.state[:, 1:] - self.state[:, :-1]
-
 
 def pad_rows(values: Tensor, length: int) -> Tensor:
     """``values (L, d)`` extended to ``length`` rows by repeating its last row."""

@@ -14,7 +14,7 @@ from inference import linear_gaussian_log_prior, weighted_linear_regression
 
 
 def linear_gaussian_log_density(
-    transition_matrix: Tensor, input_matrix: Tensor, scale_tril: Tensor, state: Tensor, wrench: Tensor
+    transition_matrix: Tensor, input_matrix: Tensor, scale_tril: Tensor, state: Tensor, wrench: Tensor, increment: Tensor
 ) -> Tensor:
     """``(N, T, K)`` log N(s_{t+1}; A_k s_t + B_k [w_t, 1], Sigma_k) for every step and phase.
 
@@ -22,20 +22,19 @@ def linear_gaussian_log_density(
         transition_matrix: ``(K, m, m)`` A_k.
         input_matrix: ``(K, m, w + 1)`` B_k (its last column is the offset).
         scale_tril: ``(K, m, m)`` Cholesky factors of Sigma_k.
-        state: ``(N, L, m)``; wrench: ``(N, L, w)``.
+        state: ``(N, T, m)`` s_t; wrench: ``(N, T, w)`` w_t; increment: ``(N, T, m)`` s_{t+1} - s_t.
     """
-    inputs = torch.cat([wrench[:, :-1], torch.ones_like(wrench[:, :-1, :1])], -1)
+    inputs = torch.cat([wrench, torch.ones_like(wrench[..., :1])], -1)
     # Predict the increment so that large absolute positions do not cost precision.
     eye = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device)
-    predicted = torch.einsum("kij,ntj->kint", transition_matrix - eye, state[:, :-1])
+    predicted = torch.einsum("kij,ntj->kint", transition_matrix - eye, state)
     predicted = predicted + torch.einsum("kij,ntj->kint", input_matrix, inputs)
-    increment = (state[:, 1:] - state[:, :-1]).permute(2, 0, 1)  # (m, N, T)
-    residual = (increment[None] - predicted).flatten(2)  # (K, m, N*T)
+    residual = (increment.permute(2, 0, 1)[None] - predicted).flatten(2)  # (K, m, N*T)
     whitened = torch.linalg.solve_triangular(scale_tril, residual, upper=False)
     half_log_det = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
     dim = state.shape[-1]
     log_density = -0.5 * whitened.square().sum(1) - half_log_det[:, None] - 0.5 * dim * math.log(2 * math.pi)
-    return log_density.reshape(-1, state.shape[0], state.shape[1] - 1).permute(1, 2, 0)
+    return log_density.reshape(-1, state.shape[0], state.shape[1]).permute(1, 2, 0)
 
 
 class LinearGaussianDynamics(nn.Module):
@@ -64,19 +63,25 @@ class LinearGaussianDynamics(nn.Module):
         """``(K, m, m)`` Sigma_k."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
-    def set_prior(self, regressors: Tensor, increments: Tensor) -> None:
-        """Scale the prior to the data: ``regressors (n, m + w)``, ``increments (n, m)`` of valid steps."""
+    observed_early = False  # s_{t+1} arrives one sample after the step's phase must be known
+
+    def set_prior(self, data) -> None:
+        """Scale the prior to the valid steps of ``data`` (a :class:`~phasemodels.model.PreparedData`)."""
+        regressors, increments = self._regression_data(data)
         tiny = torch.finfo(regressors.dtype).tiny
         self.prior_precision = self.ridge * regressors.var(0).clamp_min(tiny)
         scale = self.covariance_floor * increments.var(0).mean().clamp_min(tiny)
         self.prior_scale = scale * torch.eye(self.state_dim, dtype=regressors.dtype, device=regressors.device)
 
-    def log_likelihood(self, state: Tensor, wrench: Tensor) -> Tensor:
+    def log_likelihood(self, data) -> Tensor:
         """``(N, T, K)`` log density of every step under every phase."""
-        return linear_gaussian_log_density(self.transition_matrix, self.input_matrix, self.scale_tril, state, wrench)
+        return linear_gaussian_log_density(
+            self.transition_matrix, self.input_matrix, self.scale_tril, data.state, data.wrench, data.increment
+        )
 
-    def m_step(self, regressors: Tensor, increments: Tensor, weights: Tensor) -> None:
-        """Closed-form MAP update from ``regressors (n, m + w)``, ``increments (n, m)``, ``weights (K, n)``."""
+    def m_step(self, data, weights: Tensor) -> None:
+        """Closed-form MAP update from the valid steps of ``data`` and phase ``weights (K, n)``."""
+        regressors, increments = self._regression_data(data)
         fit = weighted_linear_regression(regressors, increments, weights, self.prior_precision, self.prior_scale)
         m = self.state_dim
         eye = torch.eye(m, dtype=regressors.dtype, device=regressors.device)
@@ -89,6 +94,11 @@ class LinearGaussianDynamics(nn.Module):
         eye = torch.eye(self.state_dim, dtype=self.transition_matrix.dtype, device=self.transition_matrix.device)
         coefficients = torch.cat([self.transition_matrix - eye, self.input_matrix[:, :, :-1]], -1)
         return linear_gaussian_log_prior(coefficients, self.covariance, self.prior_precision, self.prior_scale).sum()
+
+    @staticmethod
+    def _regression_data(data) -> tuple[Tensor, Tensor]:
+        mask = data.mask
+        return torch.cat([data.state[mask], data.wrench[mask]], -1), data.increment[mask]
 
     def num_free_parameters(self) -> int:
         """A_k, B_k (with offset) and the symmetric Sigma_k of every phase."""

@@ -16,19 +16,31 @@ from .batch import DemoBatch, pad_rows
 from .demonstration import Demonstration
 from .dynamics import LinearGaussianDynamics
 from .features import FeatureFunction, TransitionFeatures, resolve_features
+from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import SoftmaxTransitions
+from .wrench_observation import WrenchObservation
 
 
 @dataclass(frozen=True)
 class PreparedData:
-    """A batch with everything EM reuses across iterations.
+    """Demonstrations as per-step tensors, with everything EM reuses across iterations.
+
+    Step t of a demonstration goes from sample t to sample t + 1. When the model
+    mirrors a symmetric task, these are the mirrored quantities (see
+    :mod:`phasemodels.symmetry`).
 
     Attributes:
         batch: the padded demonstrations.
-        features: ``(N, L, D)`` transition features of every sample.
+        state: ``(N, T, m)`` s_t.
+        wrench: ``(N, T, w)`` w_t.
+        increment: ``(N, T, m)`` s_{t+1} - s_t.
+        features: ``(N, T, D)`` transition features phi(z_t).
     """
 
     batch: DemoBatch
+    state: Tensor
+    wrench: Tensor
+    increment: Tensor
     features: Tensor
 
     @property
@@ -41,11 +53,6 @@ class PreparedData:
         """``(N, T - 1)`` valid transitions (into steps 1 .. T - 1)."""
         return self.batch.mask[:, 1:]
 
-    @property
-    def transition_features(self) -> Tensor:
-        """``(N, T - 1, D)`` phi(z_t) of the samples that drive transitions."""
-        return self.features[:, 1 : self.batch.mask.shape[1]]
-
 
 class InputDrivenARHMM(nn.Module):
     """Phases with linear-Gaussian AR dynamics and wrench-driven softmax transitions.
@@ -54,6 +61,12 @@ class InputDrivenARHMM(nn.Module):
         s_{t+1} | s_t, a_t, \\rho_t = k \\sim N(A_k s_t + B_k a_t, \\Sigma_k), \\quad a_t = [w_t, 1]
 
         p(\\rho_t = j | \\rho_{t-1} = i, z_t) = \\mathrm{softmax}_j(W_{ij} \\cdot \\phi(z_t))
+
+    The defaults are the paper's model. Options that make phases identifiable (each
+    a component with its own exact M-step) go beyond it: ``wrench_observation``
+    adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)``, ``mirror`` makes the dynamics of
+    the two sides of a symmetric chamfer one phase, ``ordered`` makes the phases
+    run left to right.
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
@@ -66,6 +79,10 @@ class InputDrivenARHMM(nn.Module):
         l2: precision of the L2 prior on standardised transition weights.
         ridge: ridge on the standardised dynamics regressors (pseudo-observations).
         covariance_floor: inverse-Wishart floor, relative to the increments' variance.
+        wrench_observation: add the phase-dependent Gaussian over the wrench.
+        mirror: ``"x"``, ``"y"`` or ``"z"``: reflect each step onto one side of the plane
+            through the goal normal to that axis (:mod:`phasemodels.symmetry`).
+        ordered: transitions only go forward in the phase order.
         dtype: float64 by default.
     """
 
@@ -77,6 +94,9 @@ class InputDrivenARHMM(nn.Module):
         l2: float = 1.0,
         ridge: float = 1e-2,
         covariance_floor: float = 1e-6,
+        wrench_observation: bool = False,
+        mirror: str | None = None,
+        ordered: bool = False,
         dtype: torch.dtype = torch.float64,
     ):
         super().__init__()
@@ -85,10 +105,12 @@ class InputDrivenARHMM(nn.Module):
         self.n_phases = int(n_phases)
         self.features = resolve_features(transition_features)
         self.l2, self.ridge, self.covariance_floor, self.dtype = l2, ridge, covariance_floor, dtype
+        self.wrench_observation, self.mirror, self.ordered = wrench_observation, mirror, ordered
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
         self.dynamics: LinearGaussianDynamics | None = None
         self.transitions: SoftmaxTransitions | None = None
+        self.emissions = nn.ModuleList()
 
     # -- construction ------------------------------------------------------------------
 
@@ -110,8 +132,15 @@ class InputDrivenARHMM(nn.Module):
             probe = self.features(torch.zeros(1, 2, m, dtype=self.dtype), torch.zeros(1, 2, w, dtype=self.dtype), torch.zeros(1, m, dtype=self.dtype))
             feature_dim = probe.shape[-1]
         self.dynamics = LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)
-        self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype)
+        self.emissions = nn.ModuleList([self.dynamics])
+        if self.wrench_observation:
+            self.emissions.append(WrenchObservation(self.n_phases, w, self.covariance_floor, self.dtype))
+        self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
         self.register_buffer("goal", torch.zeros(m, dtype=self.dtype))
+        if self.mirror is not None:
+            self.register_buffer("state_flips", flip_mask(self.state_names, self.mirror))
+            self.register_buffer("wrench_flips", flip_mask(self.wrench_names, self.mirror))
+            self.mirror_axis = self.state_names.index(self.mirror)
         return self
 
     @property
@@ -135,42 +164,94 @@ class InputDrivenARHMM(nn.Module):
                 f"{batch.names[0]}: columns {batch.state_names + batch.wrench_names} do not match the model's "
                 f"{self.state_names + self.wrench_names}"
             )
-        features = self.features(batch.state, batch.wrench, batch.goal)
-        return PreparedData(batch, features)
+        return self._step_tensors(batch, batch.state, batch.wrench, batch.goal)
+
+    def _step_tensors(self, batch, state: Tensor, wrench: Tensor, goal: Tensor) -> PreparedData:
+        """Per-step tensors of samples ``state (N, L, m)``, ``wrench (N, L, w)``, mirrored if asked."""
+        current, following, force = state[:, :-1], state[:, 1:], wrench[:, :-1]
+        if self.mirror is not None:
+            signs = mirror_signs(current, goal, self.mirror_axis)
+            offset = goal[:, None, :]
+            following = offset + reflect(following - offset, signs, self.state_flips)
+            current = offset + reflect(current - offset, signs, self.state_flips)
+            force = reflect(force, signs, self.wrench_flips)
+        features = self.features(current, force, goal)
+        return PreparedData(batch, current, force, following - current, features)
 
     def initialize(self, data: PreparedData, generator: torch.Generator) -> None:
-        """Scale the priors to the data, then an M-step from k-means++ labels of velocity and wrench."""
-        batch, mask = data.batch, data.mask
-        regressors, increments = batch.regressors[mask], batch.increments[mask]
-        self.dynamics.set_prior(regressors, increments)
-        self.transitions.set_prior(data.features[:, :-1][mask])
-        self.goal = batch.goal.mean(0)
-        points = torch.cat([increments, batch.wrench[:, :-1][mask]], -1)
+        """Scale the priors to the data, then an M-step from k-means++ labels of velocity and wrench.
+
+        Clusters are numbered in the order they appear in time (their mean position in
+        the normalised time of each demonstration), which an ordered model needs.
+        """
+        mask = data.mask
+        for component in self.emissions:
+            component.set_prior(data)
+        self.transitions.set_prior(data.features[mask])
+        self.goal = data.batch.goal.mean(0)
+        points = torch.cat([data.increment[mask], data.wrench[mask]], -1)
         points = (points - points.mean(0)) / points.std(0).clamp_min(torch.finfo(points.dtype).tiny)
         labels = inference.kmeans(points, self.n_phases, generator).labels
-        self.m_step(data, _hard_posterior(labels, mask, self.n_phases, self.dtype))
+        progress = (torch.arange(mask.shape[1], device=mask.device)[None] / data.batch.num_steps[:, None])[mask]
+        mean_time = torch.zeros(self.n_phases, dtype=progress.dtype).index_add_(0, labels, progress)
+        mean_time = mean_time / torch.bincount(labels, minlength=self.n_phases).clamp_min(1)
+        rank = torch.empty_like(labels[: self.n_phases])
+        rank[mean_time.argsort()] = torch.arange(self.n_phases, device=labels.device)
+        self.m_step(data, _hard_posterior(rank[labels], mask, self.n_phases, self.dtype, self.transitions.allowed))
 
     def potentials(self, data: PreparedData) -> HMMPotentials:
         """Log potentials of every demonstration in ``data``."""
-        batch = data.batch
+        likelihoods = [component.log_likelihood(data) for component in self.emissions]
+        early = [value for value, c in zip(likelihoods, self.emissions) if c.observed_early]
         return HMMPotentials(
             self.transitions.log_initial(data.features[:, 0]),
-            self.transitions.log_transition(data.transition_features),
-            self.dynamics.log_likelihood(batch.state, batch.wrench),
-            batch.mask,
+            self.transitions.log_transition(data.features[:, 1:]),
+            sum(likelihoods),
+            data.mask,
+            sum(early) if early else None,
         )
 
     def m_step(self, data: PreparedData, posterior: Posterior) -> None:
         """Closed-form dynamics update and Newton transition update from the posteriors."""
-        batch, mask, tmask = data.batch, data.mask, data.transition_mask
-        self.dynamics.m_step(batch.regressors[mask], batch.increments[mask], posterior.gamma[mask].T)
-        self.transitions.m_step(
-            data.features[:, 0], posterior.gamma[:, 0], data.transition_features[tmask], posterior.xi[tmask]
-        )
+        mask, tmask = data.mask, data.transition_mask
+        weights = posterior.gamma[mask].T
+        for component in self.emissions:
+            component.m_step(data, weights)
+        self.transitions.m_step(data.features[:, 0], posterior.gamma[:, 0], data.features[:, 1:][tmask], posterior.xi[tmask])
 
     def log_prior(self) -> Tensor:
         """Log prior density of all parameters (what EM adds to the log-likelihood)."""
-        return self.dynamics.log_prior() + self.transitions.log_prior()
+        return sum(component.log_prior() for component in self.emissions) + self.transitions.log_prior()
+
+    # -- the inference.OnlineModel protocol ----------------------------------------------
+
+    def online_log_initial(self, observation: tuple) -> Tensor:
+        """``(K,)`` log p(rho_1 | z_1) for one live sample ``(state, wrench)``."""
+        return self.transitions.log_initial(self._online_steps(observation, observation).features[:, 0])[0]
+
+    def online_log_transition(self, observation: tuple) -> Tensor:
+        """``(K, K)`` log transition matrix driven by one live sample ``(state, wrench)``."""
+        return self.transitions.log_transition(self._online_steps(observation, observation).features)[0, 0]
+
+    def online_log_early_likelihood(self, observation: tuple) -> Tensor:
+        """``(K,)`` log density of what a step reveals at its first sample (the wrench term)."""
+        steps = self._online_steps(observation, observation)
+        early = [c.log_likelihood(steps)[0, 0] for c in self.emissions if c.observed_early]
+        return sum(early) if early else steps.state.new_zeros(self.n_phases)
+
+    def online_log_likelihood(self, previous: tuple, observation: tuple) -> Tensor:
+        """``(K,)`` log density of what the step from ``previous`` reveals with ``observation``."""
+        steps = self._online_steps(previous, observation)
+        late = [c.log_likelihood(steps)[0, 0] for c in self.emissions if not c.observed_early]
+        return sum(late)
+
+    def _online_steps(self, previous: tuple, observation: tuple) -> PreparedData:
+        state = torch.stack([self._as_tensor(previous[0]), self._as_tensor(observation[0])])[None]
+        wrench = torch.stack([self._as_tensor(previous[1]), self._as_tensor(observation[1])])[None]
+        return self._step_tensors(None, state, wrench, self.goal[None])
+
+    def _as_tensor(self, value) -> Tensor:
+        return torch.as_tensor(value, dtype=self.dtype, device=self.goal.device)
 
     # -- conveniences --------------------------------------------------------------------
 
@@ -188,7 +269,7 @@ class InputDrivenARHMM(nn.Module):
         if count == "paper":
             return self.n_phases**2 + 2 * self.n_phases - 1
         if count == "model":
-            return self.dynamics.num_free_parameters() + self.transitions.num_free_parameters()
+            return sum(c.num_free_parameters() for c in self.emissions) + self.transitions.num_free_parameters()
         raise ValueError(f"count must be 'model' or 'paper', not {count!r}")
 
     @torch.no_grad()
@@ -220,19 +301,26 @@ class InputDrivenARHMM(nn.Module):
         phases = torch.zeros(num, longest, dtype=torch.long)
         scale_tril = self.dynamics.scale_tril
         rows = torch.arange(num)
+        eye = torch.eye(m, dtype=self.dtype)
         for t in range(longest - 1):
-            phi = self.features(state[:, t : t + 1], forces[:, t : t + 1], goal_t)[:, 0]
+            current = state[:, t : t + 1].expand(-1, 2, -1)  # the next sample is not drawn yet
+            steps = self._step_tensors(None, current, forces[:, t : t + 1].expand(-1, 2, -1), goal_t)
+            phi = steps.features[:, 0]
             if t == 0:
                 logits = self.transitions.log_initial(phi)
             else:
                 logits = self.transitions.log_transition(phi[:, None])[rows, 0, phases[:, t - 1]]
             phases[:, t] = torch.multinomial(logits.exp(), 1, generator=generator).squeeze(-1)
             k = phases[:, t]
-            inputs = torch.cat([forces[:, t], torch.ones(num, 1, dtype=self.dtype)], -1)
-            mean = torch.einsum("nij,nj->ni", self.dynamics.transition_matrix[k], state[:, t])
-            mean = mean + torch.einsum("nij,nj->ni", self.dynamics.input_matrix[k], inputs)
+            inputs = torch.cat([steps.wrench[:, 0], torch.ones(num, 1, dtype=self.dtype)], -1)
+            increment = torch.einsum("nij,nj->ni", self.dynamics.transition_matrix[k] - eye, steps.state[:, 0])
+            increment = increment + torch.einsum("nij,nj->ni", self.dynamics.input_matrix[k], inputs)
             noise = torch.randn(num, m, 1, generator=generator, dtype=self.dtype)
-            state[:, t + 1] = mean + (scale_tril[k] @ noise).squeeze(-1)
+            increment = increment + (scale_tril[k] @ noise).squeeze(-1)
+            if self.mirror is not None:  # the reflection is its own inverse
+                signs = mirror_signs(state[:, t : t + 1], goal_t, self.mirror_axis)
+                increment = reflect(increment[:, None], signs, self.state_flips)[:, 0]
+            state[:, t + 1] = state[:, t] + increment
         phases[:, -1] = phases[:, -2]
         demos = []
         for n, length in enumerate(lengths):
@@ -259,9 +347,9 @@ class InputDrivenARHMM(nn.Module):
             raise RuntimeError("the model has no parameters yet: fit it, load it, or call build() first")
 
 
-def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.dtype) -> Posterior:
-    """One-hot gamma and xi from hard labels of the valid steps."""
+def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.dtype, allowed: Tensor) -> Posterior:
+    """One-hot gamma and xi from hard labels of the valid steps (disallowed moves dropped)."""
     gamma = torch.zeros(*mask.shape, num_states, dtype=dtype, device=mask.device)
     gamma[mask] = nn.functional.one_hot(labels, num_states).to(gamma.dtype)
-    xi = gamma[:, :-1, :, None] * gamma[:, 1:, None, :]
+    xi = gamma[:, :-1, :, None] * gamma[:, 1:, None, :] * allowed
     return Posterior(torch.zeros(mask.shape[0], dtype=gamma.dtype), gamma, xi, mask)

@@ -4,7 +4,9 @@
     p(rho_t = j | rho_{t-1} = i, z_t) = softmax_j(W[i, j] . phi(z_t))
 
 Reference classes fix identifiability: ``W0[0] = 0`` and ``W[i, i] = 0`` (staying
-in a phase is each row's baseline). An L2 prior of precision ``l2 * scale_d^2``
+in a phase is each row's baseline). With ``ordered=True`` the phases run left to
+right: ``i -> j`` is a structural zero for ``j < i``, since a compliant task goes
+through its phases in order. An L2 prior of precision ``l2 * scale_d^2``
 on feature d (``scale_d`` its standard deviation over the training data) keeps
 separable data finite and makes the prior independent of the features' units.
 """
@@ -14,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from inference import fit_softmax_regression
+from inference import fit_softmax_regression, masked_log_softmax
 
 
 def softmax_log_initial(initial_weights: Tensor, features: Tensor) -> Tensor:
@@ -22,17 +24,22 @@ def softmax_log_initial(initial_weights: Tensor, features: Tensor) -> Tensor:
     return torch.log_softmax(features @ initial_weights.T, -1)
 
 
-def softmax_log_transition(transition_weights: Tensor, features: Tensor) -> Tensor:
-    """``(N, T, K, K)`` log p(rho_t = j | rho_{t-1} = i, z_t) from ``(K, K, D)`` and ``(N, T, D)``."""
-    return torch.log_softmax(torch.einsum("ntd,ijd->ntij", features, transition_weights), -1)
+def softmax_log_transition(transition_weights: Tensor, features: Tensor, allowed: Tensor | None = None) -> Tensor:
+    """``(N, T, K, K)`` log p(rho_t = j | rho_{t-1} = i, z_t) from ``(K, K, D)`` and ``(N, T, D)``.
+
+    ``allowed (K, K)`` marks the possible transitions (default: all).
+    """
+    return masked_log_softmax(torch.einsum("ntd,ijd->ntij", features, transition_weights), allowed)
 
 
 class SoftmaxTransitions(nn.Module):
     """Initial and transition weights with their Newton M-step."""
 
-    def __init__(self, num_phases: int, feature_dim: int, l2: float, dtype: torch.dtype):
+    def __init__(self, num_phases: int, feature_dim: int, l2: float, dtype: torch.dtype, ordered: bool = False):
         super().__init__()
-        self.num_phases, self.feature_dim, self.l2 = num_phases, feature_dim, l2
+        self.num_phases, self.feature_dim, self.l2, self.ordered = num_phases, feature_dim, l2, ordered
+        allowed = torch.ones(num_phases, num_phases, dtype=torch.bool)
+        self.register_buffer("allowed", allowed.triu() if ordered else allowed)
         self.register_buffer("initial_weights", torch.zeros(num_phases, feature_dim, dtype=dtype))
         self.register_buffer("transition_weights", torch.zeros(num_phases, num_phases, feature_dim, dtype=dtype))
         self.register_buffer("prior_precision", torch.full((feature_dim,), l2, dtype=dtype))
@@ -50,7 +57,7 @@ class SoftmaxTransitions(nn.Module):
 
     def log_transition(self, features: Tensor) -> Tensor:
         """``(N, T, K, K)`` log transition tensors from features ``(N, T, D)``."""
-        return softmax_log_transition(self.transition_weights, features)
+        return softmax_log_transition(self.transition_weights, features, self.allowed)
 
     def m_step(self, initial_features: Tensor, initial_counts: Tensor, features: Tensor, counts: Tensor) -> None:
         """Newton MAP update.
@@ -71,6 +78,7 @@ class SoftmaxTransitions(nn.Module):
             self.transition_weights,
             torch.arange(k, device=features.device),
             self.prior_precision,
+            allowed=self.allowed,
         )
         self.transition_weights = transitions.weights
 
@@ -80,7 +88,7 @@ class SoftmaxTransitions(nn.Module):
         return -0.5 * (self.prior_precision * squares).sum()
 
     def num_free_parameters(self) -> int:
-        """(K - 1) D initial and K (K - 1) D transition weights (one reference class per row)."""
+        """(K - 1) D initial weights and D per allowed transition that is not a row's reference."""
         k, d = self.num_phases, self.feature_dim
-        return (k - 1) * d + k * (k - 1) * d
+        return (k - 1) * d + (int(self.allowed.sum()) - k) * d
 

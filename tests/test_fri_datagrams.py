@@ -152,7 +152,9 @@ def test_decode_rejects_wrong_id_and_packet_size_field():
 
 
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
-@pytest.mark.parametrize("offset, field", [(500, "est_ext_tcp_ft"), (244, "msr_cart_pos"), (140, "timestamp"), (912, "gravity")])
+@pytest.mark.parametrize(
+    "offset, field", [(500, "est_ext_tcp_ft"), (244, "msr_cart_pos"), (140, "timestamp"), (912, "gravity")]
+)
 def test_decode_rejects_non_finite_values_naming_the_field(value, offset, field):
     data = handmade_measurement()
     struct.pack_into("<f", data, offset, value)

@@ -114,7 +114,7 @@ def test_predicted_is_filtered_pushed_through_the_transition():
 def test_results_do_not_depend_on_the_order_of_chains():
     potentials = random_potentials(3, [5, 2, 4], seed=11)
     order = torch.tensor([2, 0, 1])
-    permuted = HMMPotentials(*(p[order] for p in potentials))
+    permuted = HMMPotentials(*(p[order] for p in potentials[:4]))
     for method in ("kernel", "scan"):
         a = forward_backward(potentials, method=method)
         b = forward_backward(permuted, method=method)

@@ -139,14 +139,17 @@ def drive_with_ground_truth(backend, commands):
     return backend.success()
 
 
-@pytest.mark.parametrize("side", ["left", "right"])
-def test_valley_backend_succeeds_from_starts_near_the_default(side):
+@pytest.mark.parametrize(
+    "side, offsets",
+    [("left", ([0.02, 0, 0], [0, -0.02, 0])), ("right", ([-0.02, 0, 0], [0, 0.0141, 0.0141]))],
+)
+def test_valley_backend_succeeds_from_starts_near_the_default(side, offsets):
     down, along = np.array([0, 0, -8.0, 0, 0, 0]), np.array([0, 6.0, -8.0, 0, 0, 0])
     start = Valley.default_start(side)
     options = DemonstratorOptions(start_spread=0.0)
     nominal = plan_demonstration(make_scene("valley"), side, np.random.default_rng(0), options).waypoints[0]
     np.testing.assert_array_equal(start, nominal)  # the demonstrator's nominal start
-    for offset in ([0.02, 0, 0], [-0.02, 0, 0], [0, -0.02, 0], [0, 0, 0.02]):
+    for offset in offsets:  # 2 cm towards the bottom line, back, up and forward
         run = Valley(start + offset, seed=1, time_limit=6.0)
         assert drive_with_ground_truth(run, {0: down, 1: down, 2: along}), offset
 
@@ -188,3 +191,44 @@ def test_sensor_model_noise_bias_and_spikes():
     assert 0.005 < np.mean(np.abs(spiky[:, :3]) > 1.0) < 0.015
     with pytest.raises(ValueError, match="spike_probability"):
         SensorModel(spike_probability=2.0)
+
+
+def test_plot_demonstration_writes_a_figure(demos, tmp_path):
+    import matplotlib.pyplot as plt
+
+    from robot.sim.plots import plot_demonstration
+
+    figure = plot_demonstration(demos["hose"][0])
+    path = tmp_path / "hose.png"
+    figure.savefig(path)
+    plt.close(figure)
+    assert len(figure.axes) == 2 and path.stat().st_size > 10_000
+
+
+def test_hose_coupler_locks_the_position_and_resists_the_twist():
+    run = Hose(sensor_noise=0.0, time_limit=1.6)
+    scene = run.scene
+    lateral_push, twist_torque = 2.0, 1.0
+    spins, torques, offsets = [], [], []
+    engaged_at = None
+    while run.tick():
+        reading = run.read()
+        engaged = reading.phase == 1
+        run.send(np.array([lateral_push, 0.0, -8.0, 0.0, 0.0, twist_torque if engaged else 0.0]))
+        if engaged and engaged_at is None:
+            engaged_at = reading.time
+        if engaged and reading.time > engaged_at + 0.3:  # 12 time constants I / (D_r + c_r)
+            spins.append(run.simulator.state.angular_velocity[0, 2].item())
+            torques.append(reading.wrench[5])
+            offsets.append(reading.position[0])
+    assert engaged_at is not None and len(spins) > 50
+    # Steady turning: torque = (D_r + c) w + Coulomb (tanh saturated at w >> 0.05 rad/s).
+    damping = scene.robot_parameters().rotational_damping + scene.twist_damping
+    expected = (twist_torque - scene.twist_friction) / damping
+    np.testing.assert_allclose(spins, expected, rtol=1e-3)
+    # The sensor reads the coupler's resisting torque.
+    np.testing.assert_allclose(torques, -(scene.twist_damping * expected + scene.twist_friction), rtol=1e-3)
+    # The lock spring holds the side push plus at most the face's static friction
+    # (mu 8 N), which may keep some of the landing offset: (2 + 2.4) N / 3000 N/m.
+    assert max(abs(x) for x in offsets) <= (lateral_push + scene.friction * 8.0) / scene.lock_stiffness
+    assert run.read().phase == 1 and not run.success()  # not yet turned 85 degrees

@@ -19,6 +19,8 @@ Safety rules (the client never trusts the link):
 - After ``max_misses`` consecutive missed measurements (a sequence gap, or
   silence longer than ``max_misses`` cycles) force is disabled until
   ``recovery_cycles`` consecutive measurements arrive without a gap.
+- A controller that restarted its counter (only older datagrams for ``max_misses``
+  cycles) is followed from its next datagram, with force disabled as above.
 - The wrench is clamped to ``max_force`` (norm of the force) and ``max_torque``.
 """
 
@@ -77,6 +79,7 @@ class LinkStats:
         clamped: wrenches reduced to the force/torque limits.
         send_errors: ``sendto`` failures.
         unanswerable_sends: ``send`` calls with no unanswered measurement.
+        foreign: datagrams from a host other than ``controller_host`` (ignored).
     """
 
     received: int = 0
@@ -94,6 +97,7 @@ class LinkStats:
     clamped: int = 0
     send_errors: int = 0
     unanswerable_sends: int = 0
+    foreign: int = 0
     malformed_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -114,6 +118,12 @@ class FRIBackend:
         min_quality: least ``FriQuality`` at which the wrench is passed on.
         nominal_period: control period assumed until the first measurement states it, s.
         first_sequence: the client's counter before its first command (the first one sends +1).
+        controller_host: if given, datagrams from any other IP address are ignored (counted as foreign).
+
+    Attributes:
+        krl_real, krl_int, krl_bool: ``(16,)``, ``(16,)`` and a 16-bit mask sent in every command
+            (KRL ``$FRI_FRM_REA/INT/BOOL``); the controller's side is in ``measurement``.
+        stats: a ``LinkStats`` of everything seen so far.
     """
 
     def __init__(
@@ -129,8 +139,12 @@ class FRIBackend:
         min_quality: int = FriQuality.GOOD,
         nominal_period: float = 0.01,
         first_sequence: int = 0,
+        controller_host: str | None = None,
     ) -> None:
-        damping = np.broadcast_to(np.asarray(cart_damping, dtype=np.float64), (6,)).copy()
+        try:
+            damping = np.broadcast_to(np.asarray(cart_damping, dtype=np.float64), (6,)).copy()
+        except ValueError:
+            raise ValueError(f"FRIBackend: cart_damping must be a scalar or (6,), got {cart_damping!r}") from None
         checks = {
             "timeout": timeout > 0,
             "max_misses": max_misses >= 1,
@@ -158,6 +172,7 @@ class FRIBackend:
         self.stats = LinkStats()
         self._nominal_period = nominal_period
         self._sequence = first_sequence
+        self.controller_host = controller_host
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._socket.bind((host, port))
@@ -309,6 +324,9 @@ class FRIBackend:
             except OSError:  # e.g. ICMP port unreachable reported on Linux; nothing to read
                 break
             self.stats.received += 1
+            if self.controller_host is not None and source[0] != self.controller_host:
+                self.stats.foreign += 1
+                continue
             try:
                 measurement = MeasurementDatagram.decode(data)
             except MalformedDatagram as error:

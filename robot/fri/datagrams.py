@@ -98,7 +98,8 @@ class Layout:
     def __init__(self, spec: tuple[tuple[str, str, tuple[int, ...]], ...]) -> None:
         self.fields = spec
         counts = [int(np.prod(shape)) for _, _, shape in spec]
-        self.struct = struct.Struct("<" + "".join(f"{n if n > 1 else ''}{code}" for n, (_, code, _) in zip(counts, spec)))
+        codes = (f"{n if n > 1 else ''}{code}" for n, (_, code, _) in zip(counts, spec))
+        self.struct = struct.Struct("<" + "".join(codes))
         self.offsets: dict[str, int] = {}
         self.slices: dict[str, slice] = {}
         offset = index = 0
@@ -345,7 +346,9 @@ def pose_to_frame(position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
     position = np.asarray(position, dtype=np.float64)
     quaternion = np.asarray(quaternion, dtype=np.float64)
     if position.shape != (3,) or quaternion.shape != (4,):
-        raise ValueError(f"pose: position shape {position.shape} and quaternion shape {quaternion.shape}, expected (3,) and (4,)")
+        raise ValueError(
+            f"pose: position shape {position.shape} and quaternion shape {quaternion.shape}, expected (3,) and (4,)"
+        )
     return np.hstack([Rotation.from_quat(quaternion).as_matrix(), position[:, None]])
 
 

@@ -173,10 +173,11 @@ class MeasurementRecord:
         return self.fault in ("", "reordered", "delayed") and self.sent_at is not None
 
 
-@dataclass(frozen=True)
+@dataclass
 class CommandRecord:
     """One valid command the fake received, with what it made of it.
 
+    ``cycle``: the fake's cycle when it arrived.
     ``answers_intact``: ``refl_seq`` names a measurement that was sent intact.
     ``on_time``: the first answer to the current cycle's measurement.
     ``applied``: its addTcpFT was applied to the plant (CMD mode).
@@ -216,10 +217,10 @@ class FakeStats:
 
 @dataclass
 class _Cycle:
+    index: int
     seq: int
     state: int
-    answer: CommandDatagram | None = None
-    answer_index: int = -1
+    answer: CommandRecord | None = None
 
 
 class FakeController:
@@ -235,7 +236,13 @@ class FakeController:
         start_seq: first measurement sequence number (to exercise the wrap at 65536).
         measurement_faults, command_faults: ``Faults`` for each direction.
         seed: seed of the fault generator.
-        max_cycles: stop after this many cycles (``None``: until ``stop()``).
+        max_cycles: stop after this many cycles (``None``: until ``stop()`` or the plant's ``tick()`` is ``False``).
+
+    ``measurements`` keeps the latest record per sequence number (at most 65536),
+    ``commands`` the latest ``max_records`` received commands.
+
+    The plant is ticked once per ``cycle`` of wall-clock time; it integrates its own
+    ``control_period``, so pass ``cycle=plant.control_period`` for real-time speed.
     """
 
     def __init__(
@@ -253,6 +260,7 @@ class FakeController:
         command_faults: Faults = Faults(),
         seed: int = 0,
         max_cycles: int | None = None,
+        max_records: int = 100_000,
     ) -> None:
         if cycle <= 0 or off_cycles < 0 or monitor_cycles < 0 or not 0 <= start_seq < SEQUENCE_MODULUS:
             raise ValueError("FakeController: cycle must be > 0, state cycles >= 0, start_seq in [0, 65535]")
@@ -271,7 +279,7 @@ class FakeController:
         self.max_cycles = max_cycles
         self.stats = FakeStats()
         self.measurements: dict[int, MeasurementRecord] = {}
-        self.commands: list[CommandRecord] = []
+        self.commands: deque[CommandRecord] = deque(maxlen=max_records)
         self._rng = np.random.default_rng(seed)
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._socket.bind((host, 0))
@@ -341,32 +349,36 @@ class FakeController:
         cycle = 0
         while not self._stop.is_set() and (self.max_cycles is None or cycle < self.max_cycles):
             deadline = next_start + self.cycle
-            self._run_cycle(cycle, deadline)
+            plant_running = self._run_cycle(cycle, deadline)
             self.stats.cycles += 1
+            if not plant_running:
+                break
             cycle += 1
             next_start = deadline
             if time.perf_counter() > next_start + self.cycle:
                 self.stats.overruns += 1
                 next_start = time.perf_counter()
 
-    def _run_cycle(self, cycle: int, deadline: float) -> None:
+    def _run_cycle(self, cycle: int, deadline: float) -> bool:
+        """One KRC cycle; returns the plant's ``tick()`` (``False``: the plant has ended)."""
         seq = (self.start_seq + cycle) % SEQUENCE_MODULUS
         state = self.state_at(cycle)
-        self._current = _Cycle(seq, state)
+        self._current = _Cycle(cycle, seq, state)
         reading = self.plant.read()
         frame = pose_to_frame(reading.position, reading.orientation)
         self._emit(cycle, seq, state, frame, self._measurement(cycle, seq, state, frame, reading).encode())
         self._receive_until(deadline, stop_when_answered=True)
         answer = self._current.answer
         applied = answer is not None and state == FriState.CMD
-        self.plant.send(wrench_from_fri(answer.add_tcp_ft) if applied else np.zeros(6))
+        self.plant.send(wrench_from_fri(answer.command.add_tcp_ft) if applied else np.zeros(6))
         if applied:
-            self.commands[self._current.answer_index] = replace(self.commands[self._current.answer_index], applied=True)
+            answer.applied = True
         self._answered.append(answer is not None)
         if answer is None:
             self.stats.missing_answers += 1
-        self.plant.tick()
+        plant_running = self.plant.tick()
         self._receive_until(deadline, stop_when_answered=False)
+        return plant_running
 
     def _measurement(
         self, cycle: int, seq: int, state: int, frame: np.ndarray, reading: RobotReading
@@ -482,14 +494,14 @@ class FakeController:
         current = self._current
         on_time = answers_intact and command.refl_seq == current.seq and current.answer is None
         round_trip = received_at - record.sent_at if answers_intact else None
+        command_record = CommandRecord(current.index, command, answers_intact, on_time, False, round_trip)
         if on_time:
-            current.answer = command
-            current.answer_index = len(self.commands)
+            current.answer = command_record
             self.stats.on_time += 1
             self._round_trips.append(round_trip)
         else:
             self.stats.late += 1
-        self.commands.append(CommandRecord(current.seq, command, answers_intact, on_time, False, round_trip))
+        self.commands.append(command_record)
 
 
 def corrupt(data: bytes, layout: Layout, rng: np.random.Generator) -> bytes:

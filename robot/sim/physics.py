@@ -35,10 +35,13 @@ Integration: semi-implicit (symplectic) Euler at ``physics_period``. Contact for
 are evaluated at the current state, the velocity update treats the robot's own
 (linear) damping implicitly, ``v+ = (v + dt (F_cmd + F_c)/m) / (1 + dt D/m)``, and
 the position uses the new velocity, ``x+ = x + dt v+``; the orientation
-``q+ = normalise((w+ dt / 2, 1) q)`` (exp to second order; ``|w| dt`` stays
-below 1e-2 rad here); the friction stretch ``s+ = s + dt v_t(v+, w+)``. All runs of a batch ``(B, ...)`` advance in one tensor step,
-with elementwise operations only, so a run's trajectory does not depend on the batch
-it is in.
+``q+ = normalise((w+ dt / 2, 1) q)`` (the exponential to second order; ``|w| dt``
+stays below 1e-2 rad here); the friction stretch ``s+ = s + dt v_t(v+, w+)``.
+
+All runs of a batch ``(B, ...)`` advance in one tensor step with elementwise
+operations only, so a run's trajectory does not depend on the batch it is in
+(bit for bit on the CPU). Any torch device works: the state lives where the start
+positions do.
 """
 
 from __future__ import annotations
@@ -49,10 +52,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import torch
 
-from robot.sim.rotations import (
-    quaternion_conjugate,
-    quaternion_multiply,
-)
+from robot.sim.rotations import quaternion_conjugate, quaternion_multiply
 
 INF = math.inf
 # Force (N) below which a friction trial counts as zero (avoids 0 / 0).
@@ -78,6 +78,14 @@ class RobotParameters:
     rotational_damping: float = 0.5
     rotational_stiffness: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    def __post_init__(self) -> None:
+        if not (self.mass > 0 and self.inertia > 0):
+            raise ValueError(f"robot mass ({self.mass}) and inertia ({self.inertia}) must be positive")
+        if self.damping < 0 or self.rotational_damping < 0 or min(self.rotational_stiffness) < 0:
+            raise ValueError("robot damping and rotational stiffness must be non-negative")
+        if len(self.rotational_stiffness) != 3:
+            raise ValueError(f"rotational_stiffness needs 3 entries, got {len(self.rotational_stiffness)}")
+
 
 @dataclass(frozen=True)
 class ContactParameters:
@@ -98,6 +106,14 @@ class ContactParameters:
     tangential_stiffness: float = 2.0e4
     tangential_damping: float = 150.0
     damping_depth: float = 2.0e-4
+
+    def __post_init__(self) -> None:
+        for name in ("stiffness", "tangential_stiffness", "damping_depth"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"contact {name} must be positive, got {getattr(self, name)}")
+        for name in ("damping", "tangential_damping"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"contact {name} must be non-negative, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,436 @@
+"""The ``phasemodels`` command line (DESIGN.md section 4).
+
+Every subcommand is a :class:`Subcommand` in :data:`SUBCOMMANDS`: a function
+adding its arguments and a function running it, so a subcommand can be replaced
+by assigning a new entry before :func:`main` runs. Bad input ends with exit
+status 2 and one line on stderr; success is 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+FEATURE_CHOICES = ("force", "state", "force+state", "none")
+
+
+class UsageError(ValueError):
+    """Bad input on the command line (exit status 2)."""
+
+
+@dataclass(frozen=True)
+class Subcommand:
+    """One ``phasemodels`` subcommand.
+
+    Attributes:
+        help: one line for ``phasemodels --help``.
+        add_arguments: adds the subcommand's arguments to its parser.
+        run: runs it and returns the exit status.
+    """
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# -- shared helpers -----------------------------------------------------------------------
+
+
+def _add_bag_topics(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--pose-topic", help="PoseStamped/TransformStamped topic, for ROS bags")
+    parser.add_argument("--wrench-topic", help="WrenchStamped topic, for ROS bags")
+
+
+def _load_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
+    """Demonstrations from CSV/Parquet files, or from ROS bags when topics are given."""
+    from phasemodels.io import DemonstrationFileError, load_demonstrations
+
+    if args.pose_topic or args.wrench_topic:
+        if not (args.pose_topic and args.wrench_topic):
+            raise UsageError("ROS bags need both --pose-topic and --wrench-topic")
+        from phasemodels.rosbag import load_rosbag
+
+        demos = [load_rosbag(paths[0], args.pose_topic, args.wrench_topic)]
+        reference = demos[0].orientation_reference  # one chart for all bags, as for files
+        demos += [load_rosbag(path, args.pose_topic, args.wrench_topic, reference) for path in paths[1:]]
+        return demos
+    for path in paths:
+        if Path(path).suffix.lower() in BAG_SUFFIXES or Path(path).is_dir():
+            raise DemonstrationFileError(path, "looks like a ROS bag; give --pose-topic and --wrench-topic")
+    return load_demonstrations(list(paths))
+
+
+def _phases(text: str) -> int | str:
+    """``--phases``: a positive integer or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto', got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto', got {text!r}")
+    return value
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _check_output(path: str | os.PathLike, force: bool) -> Path:
+    """An output path that may be written: refuse an existing file without ``--force``."""
+    path = Path(path)
+    if path.exists() and not force:
+        raise UsageError(f"{path}: exists already; pass --force to replace it")
+    if path.is_dir():
+        raise UsageError(f"{path}: is a directory")
+    if not path.parent.is_dir():
+        raise UsageError(f"{path}: directory {path.parent} does not exist")
+    return path
+
+
+def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(temporary)`` beside ``path``, then rename into place; nothing is left on failure."""
+    temporary = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp{path.suffix}"
+    try:
+        write(temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def _check_figure_format(path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    formats = Figure().canvas.get_supported_filetypes()
+    if path.suffix.lstrip(".").lower() not in formats:
+        raise UsageError(f"{path}: unknown figure format {path.suffix!r}; use one of {', '.join(sorted(formats))}")
+
+
+def _save_figure(figure, path: Path) -> None:
+    fmt = path.suffix.lstrip(".").lower()
+    _write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120))
+
+
+def segmentation_table(model, demo):
+    """``time, phase, filtered_phase, p_0 .. p_{K-1}`` of one demonstration (a DataFrame).
+
+    A demonstration of L samples has L - 1 steps; the last sample repeats the last
+    step's values. ``phase`` is the Viterbi path, ``filtered_phase`` the argmax of
+    the filtered (online) probabilities, ``p_k`` the smoothed posteriors.
+    """
+    import numpy as np
+    import pandas as pd
+
+    import inference
+
+    gamma = inference.posterior(model, demo).gamma.detach().cpu().numpy()
+    path = inference.viterbi(model, demo).cpu().numpy()
+    online = inference.filtered(model, demo).filtered.detach().cpu().numpy().argmax(-1)
+    last = lambda values: np.concatenate([values, values[-1:]], 0)  # noqa: E731
+    table = {"time": demo.time, "phase": last(path), "filtered_phase": last(online)}
+    table.update({f"p_{k}": column for k, column in enumerate(last(gamma).T)})
+    return pd.DataFrame(table)
+
+
+# -- fit ----------------------------------------------------------------------------------
+
+
+def _fit_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("demos", nargs="+", metavar="DEMO", help="demonstration files (CSV, Parquet, or ROS bags)")
+    parser.add_argument("--phases", type=_phases, default="auto", help="number of phases, or 'auto' (BIC); default auto")
+    parser.add_argument("--max-phases", type=_positive, default=8, help="largest K tried by --phases auto (default 8)")
+    parser.add_argument("--transition-features", choices=FEATURE_CHOICES, default="force")
+    parser.add_argument("--restarts", type=_positive, default=3, help="EM initialisations (default 3)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-iter", type=_positive, default=300, help="EM iterations per restart (default 300)")
+    parser.add_argument("--method", choices=("em", "svi"), default="em")
+    parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out")
+    _add_bag_topics(parser)
+
+
+def run_fit(args: argparse.Namespace) -> int:
+    """Fit a model (choosing K by BIC with ``--phases auto``) and save it."""
+    import inference
+    from phasemodels.model import InputDrivenARHMM
+    from phasemodels.modelfile import fit_summary, save_model
+    from phasemodels.selection import select_phases
+
+    out = _check_output(args.out, args.force)
+    fit_svi = getattr(inference, "fit_svi", None)
+    if args.method == "svi" and fit_svi is None:
+        raise UsageError("--method svi: svi is not available yet")
+    demos = _load_demos(args.demos, args)
+    fit_options = {"max_iter": args.max_iter}
+    if args.phases == "auto":
+        selection = select_phases(
+            demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed, fit_options=fit_options
+        )
+        print(selection.table.to_string(index=False))
+        print(f"chosen K = {selection.best} (by bic)")
+        n_phases, model, result = selection.best, selection.best_model, selection.fits[selection.best]
+    else:
+        n_phases = args.phases
+        model = InputDrivenARHMM(n_phases, args.transition_features)
+        result = inference.fit_em(model, demos, restarts=args.restarts, seed=args.seed, **fit_options)
+    if args.method == "svi":
+        model = InputDrivenARHMM(n_phases, args.transition_features)
+        result = fit_svi(model, demos, seed=args.seed)
+        log_likelihood = float(inference.posterior(model, demos).log_likelihood.sum())
+        summary = {"log_likelihood": log_likelihood, "method": "svi", "seed": args.seed,
+                   "converged": bool(getattr(result, "converged", False))}
+    else:
+        summary = fit_summary(result, args.restarts, "em", seed=args.seed)
+    summary["demonstrations"] = [demo.name for demo in demos]
+    save_model(model, out, summary, overwrite=args.force)
+    print(f"fitted {n_phases} phases: log-likelihood {summary['log_likelihood']:.6g}; saved {out}")
+    return 0
+
+
+# -- select -------------------------------------------------------------------------------
+
+
+def _select_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("demos", nargs="+", metavar="DEMO")
+    parser.add_argument("--max-phases", type=_positive, default=8)
+    parser.add_argument("--min-phases", type=_positive, default=1)
+    parser.add_argument("--criterion", choices=("bic", "aic", "heldout"), default="bic")
+    parser.add_argument("--count", choices=("model", "paper"), default="model", help="parameter count of BIC/AIC")
+    parser.add_argument("--transition-features", choices=FEATURE_CHOICES, default="force")
+    parser.add_argument("--restarts", type=_positive, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-iter", type=_positive, default=300)
+    parser.add_argument("--plot", metavar="FILE", help="write the criterion against K (png, pdf, svg, ...)")
+    _add_bag_topics(parser)
+
+
+def run_select(args: argparse.Namespace) -> int:
+    """Print the model-order table and the chosen K; plot it if asked."""
+    from phasemodels.selection import plot_selection, select_phases
+
+    plot = None
+    if args.plot:
+        plot = _check_output(args.plot, force=True)
+        _check_figure_format(plot)
+    if args.min_phases > args.max_phases:
+        raise UsageError(f"--min-phases {args.min_phases} is above --max-phases {args.max_phases}")
+    demos = _load_demos(args.demos, args)
+    result = select_phases(
+        demos,
+        args.max_phases,
+        args.criterion,
+        args.transition_features,
+        args.restarts,
+        args.seed,
+        args.count,
+        min_phases=args.min_phases,
+        fit_options={"max_iter": args.max_iter},
+    )
+    print(result.table.to_string(index=False))
+    print(f"chosen K = {result.best} (by {args.criterion})")
+    if plot is not None:
+        _save_figure(plot_selection(result).figure, plot)
+    return 0
+
+
+# -- segment ------------------------------------------------------------------------------
+
+
+def _segment_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", metavar="MODEL", help="model file written by 'phasemodels fit'")
+    parser.add_argument("demo", metavar="DEMO", help="demonstration file")
+    parser.add_argument("--out", metavar="LABELS.csv", help="CSV to write (default: standard output)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out")
+    _add_bag_topics(parser)
+
+
+def run_segment(args: argparse.Namespace) -> int:
+    """Write the phase posteriors, Viterbi path and online phase of one demonstration."""
+    from phasemodels.modelfile import load_model
+
+    out = _check_output(args.out, args.force) if args.out else None
+    model, _ = load_model(args.model)
+    (demo,) = _load_demos([args.demo], args)
+    table = segmentation_table(model, demo)
+    if out is None:
+        table.to_csv(sys.stdout, index=False)
+    else:
+        _write_atomically(out, lambda temporary: table.to_csv(temporary, index=False))
+    return 0
+
+
+# -- simulate -----------------------------------------------------------------------------
+
+
+def _simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", metavar="TASK", help="valley, corner or hose")
+    parser.add_argument("--demos", type=_positive, default=5, help="number of demonstrations (default 5)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True, metavar="DIR")
+    parser.add_argument("--force", action="store_true", help="replace existing demonstration files in DIR")
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    """Simulate demonstrations of a task with the torch simulator and write them as CSV."""
+    try:
+        from robot.sim import write_demonstrations
+    except ImportError:
+        raise UsageError("simulate is not available yet") from None
+    out = Path(args.out)
+    existing = [str(out / f"{args.task}_{i:03d}.csv") for i in range(args.demos) if (out / f"{args.task}_{i:03d}.csv").exists()]
+    if existing and not args.force:
+        raise UsageError(f"{existing[0]}: exists already; pass --force to replace it")
+    for path in write_demonstrations(args.task, args.demos, args.seed, out):
+        print(path)
+    return 0
+
+
+# -- demo ---------------------------------------------------------------------------------
+
+
+def _demo_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="phasemodels-demo", metavar="DIR", help="directory to write (default phasemodels-demo)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--force", action="store_true", help="replace earlier demo output in DIR")
+
+
+DEMO_PHASES, DEMO_DEMOS, DEMO_SAMPLES, DEMO_MAX_PHASES, DEMO_RESTARTS, DEMO_MAX_ITER = 3, 5, 2000, 5, 2, 100
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """The pipeline on synthetic data: sample, choose K, fit, save, segment, score, plot."""
+    import numpy as np
+
+    import inference
+    from phasemodels.io import save_demonstrations
+    from phasemodels.modelfile import fit_summary, save_model
+    from phasemodels.selection import select_phases
+    from phasemodels.synthetic import best_permutation_accuracy, reference_model, sample_demonstrations
+
+    out = Path(args.out)
+    targets = [out / "model.safetensors", out / "segmentation.png"]
+    targets += [out / f"demo_{i:03d}.csv" for i in range(DEMO_DEMOS)]
+    existing = [path for path in targets if path.exists()]
+    if existing and not args.force:
+        raise UsageError(f"{existing[0]}: exists already; pass --force to replace it")
+    start = time.perf_counter()
+    truth = reference_model(DEMO_PHASES)
+    demos = sample_demonstrations(truth, DEMO_DEMOS, DEMO_SAMPLES, args.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    save_demonstrations(demos, out, stem="demo", overwrite=True)
+    print(f"sampled {DEMO_DEMOS} demonstrations of {DEMO_SAMPLES} samples from a {DEMO_PHASES}-phase model into {out}")
+    selection = select_phases(
+        demos, DEMO_MAX_PHASES, "bic", restarts=DEMO_RESTARTS, seed=args.seed, fit_options={"max_iter": DEMO_MAX_ITER}
+    )
+    print(selection.table.to_string(index=False))
+    model, k = selection.best_model, selection.best
+    print(f"chosen K = {k} (by bic; the truth is {DEMO_PHASES})")
+    save_model(model, out / "model.safetensors", fit_summary(selection.fits[k], DEMO_RESTARTS), overwrite=True)
+    paths = inference.viterbi(model, demos).cpu().numpy()
+    labels = np.concatenate([demo.phase[:-1] for demo in demos])
+    predicted = np.concatenate([path[: demo.num_samples - 1] for path, demo in zip(paths, demos)])
+    accuracy = best_permutation_accuracy(labels, predicted, max(k, DEMO_PHASES))
+    print(f"segmentation accuracy (Viterbi, best label permutation): {accuracy:.4f}")
+    figure = _segmentation_figure(segmentation_table(model, demos[0]), demos[0])
+    _save_figure(figure, out / "segmentation.png")
+    print(f"wrote {out / 'model.safetensors'} and {out / 'segmentation.png'} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _segmentation_figure(table, demo):
+    """Phase posteriors of one demonstration over time, above its true and Viterbi phases."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(8, 4.5), layout="constrained")
+    top, bottom = figure.subplots(2, 1, sharex=True, height_ratios=(3, 1))
+    probabilities = [column for column in table.columns if column.startswith("p_")]
+    top.stackplot(table["time"], table[probabilities].to_numpy().T, labels=[f"phase {c[2:]}" for c in probabilities])
+    top.set_ylabel("p(phase | demonstration)")
+    top.set_ylim(0, 1)
+    top.legend(loc="upper right", fontsize="small")
+    top.set_title(demo.name)
+    bottom.step(demo.time, demo.phase, where="post", color="k", label="true phase")
+    bottom.step(table["time"], table["phase"], where="post", color="C3", linestyle="--", label="Viterbi (model labels)")
+    bottom.set_xlabel("time (s)")
+    bottom.set_ylabel("phase")
+    bottom.legend(loc="upper left", fontsize="small")
+    return figure
+
+
+# -- not yet available ----------------------------------------------------------------------
+
+
+def _rest_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("arguments", nargs=argparse.REMAINDER)
+
+
+def _not_available(name: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        raise UsageError(f"{name} is not available yet")
+
+    return run
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {
+    "fit": Subcommand("fit a model to demonstrations and save it", _fit_arguments, run_fit),
+    "select": Subcommand("choose the number of phases (BIC, AIC, held-out)", _select_arguments, run_select),
+    "segment": Subcommand("label every sample of a demonstration with its phase", _segment_arguments, run_segment),
+    "simulate": Subcommand("simulate demonstrations of a task", _simulate_arguments, run_simulate),
+    "reproduce": Subcommand("reproduce a task with a model (simulator or FRI)", _rest_arguments, _not_available("reproduce")),
+    "ablate": Subcommand("compare transition features", _rest_arguments, _not_available("ablate")),
+    "demo": Subcommand("the whole pipeline on built-in synthetic data", _demo_arguments, run_demo),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand in :data:`SUBCOMMANDS`."""
+    parser = argparse.ArgumentParser(
+        prog="phasemodels", description="Segment in-contact robot demonstrations into phases."
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, command in SUBCOMMANDS.items():
+        sub = commands.add_parser(name, help=command.help, description=command.help)
+        command.add_arguments(sub)
+        sub.set_defaults(run=command.run)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line, without the source line that Python would print."""
+    print(f"phasemodels: warning: {category.__name__}: {message}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 success, 2 bad input)."""
+    args = build_parser().parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        try:
+            return args.run(args)
+        except BrokenPipeError:  # the reader of standard output went away (e.g. `| head`)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
+        except (ValueError, OSError) as error:  # bad input: files, columns, rows, arguments
+            message = " ".join(str(error).split())
+            print(f"phasemodels {args.command}: error: {message}", file=sys.stderr)
+            return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""The ``phasemodels`` command line, end to end through a real subprocess."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+import inference
+from phasemodels.io import load_demonstrations, save_demonstrations
+from phasemodels.model import InputDrivenARHMM
+from phasemodels.modelfile import load_model
+from phasemodels.synthetic import reference_model, sample_demonstrations
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def phasemodels(*arguments, cwd):
+    """Run ``python -m phasemodels.cli ARGUMENTS`` and return the completed process."""
+    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "phasemodels.cli", *map(str, arguments)],
+        cwd=cwd, env=environment, capture_output=True, text=True, timeout=300,
+    )
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """Two 300-sample demonstrations of a 2-phase model, and a model fitted on them by the CLI."""
+    directory = tmp_path_factory.mktemp("cli")
+    paths = save_demonstrations(sample_demonstrations(reference_model(2), 2, 300, seed=0), directory)
+    model_path = directory / "model.safetensors"
+    fit = phasemodels("fit", *paths, "--phases", 2, "--restarts", 1, "--seed", 0, "--out", model_path, cwd=directory)
+    assert fit.returncode == 0, fit.stderr
+    return directory, paths, model_path
+
+
+def test_fit_save_load_segment_matches_the_python_api(workspace):
+    directory, paths, model_path = workspace
+    labels = directory / "labels.csv"
+    result = phasemodels("segment", model_path, paths[0], "--out", labels, cwd=directory)
+    assert result.returncode == 0, result.stderr
+    table = pd.read_csv(labels)
+    assert list(table.columns) == ["time", "phase", "filtered_phase", "p_0", "p_1"]
+    demos = load_demonstrations(paths)
+    demo = demos[0]
+    assert len(table) == demo.num_samples
+    # The same fit done in Python: same data, seed and restarts.
+    model = InputDrivenARHMM(2)
+    inference.fit_em(model, demos, restarts=1, seed=0)
+    loaded, header = load_model(model_path)
+    assert header.fit["restarts"] == 1 and header.fit["method"] == "em"
+    for reference in (model, loaded):
+        gamma = inference.posterior(reference, demo).gamma.numpy()
+        expected = np.concatenate([gamma, gamma[-1:]])  # the last sample repeats the last step
+        # CSV holds repr-exact floats; 1e-9 covers summation-order differences between processes.
+        np.testing.assert_allclose(table[["p_0", "p_1"]].to_numpy(), expected, rtol=0, atol=1e-9)
+    path = inference.viterbi(loaded, demo).numpy()
+    np.testing.assert_array_equal(table["phase"].to_numpy(), np.append(path, path[-1]))
+    online = inference.filtered(loaded, demo).filtered.numpy().argmax(-1)
+    np.testing.assert_array_equal(table["filtered_phase"].to_numpy(), np.append(online, online[-1]))
+    np.testing.assert_array_equal(table["time"].to_numpy(), demo.time)
+    # Without --out the same CSV goes to standard output.
+    printed = phasemodels("segment", model_path, paths[0], cwd=directory)
+    assert printed.returncode == 0 and printed.stdout == labels.read_text()
+
+
+def test_select_prints_the_table_and_picks_the_true_k(workspace):
+    directory, paths, _ = workspace
+    plot = directory / "selection.png"
+    result = phasemodels("select", *paths, "--max-phases", 3, "--restarts", 1, "--plot", plot, cwd=directory)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].split() == ["K", "log_likelihood", "num_parameters", "bic", "aic", "converged"]
+    assert [line.split()[0] for line in lines[1:4]] == ["1", "2", "3"]
+    # BIC of K = 2 beats K = 1 and K = 3 by about 380 and 240 on these 598 steps.
+    assert lines[-1] == "chosen K = 2 (by bic)"
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_fit_never_overwrites_without_force(workspace):
+    directory, paths, model_path = workspace
+    before = model_path.read_bytes()
+    result = phasemodels("fit", paths[0], "--phases", 1, "--out", model_path, cwd=directory)
+    assert result.returncode == 2
+    assert result.stderr.strip() == f"phasemodels fit: error: {model_path}: exists already; pass --force to replace it"
+    assert model_path.read_bytes() == before
+
+
+def test_unavailable_subcommands_exit_2(workspace):
+    directory, paths, _ = workspace
+    for arguments in (("reproduce", "model.safetensors", "--task", "valley"), ("ablate",)):
+        result = phasemodels(*arguments, cwd=directory)
+        assert (result.returncode, result.stderr.strip()) == (2, f"phasemodels {arguments[0]}: error: {arguments[0]} is not available yet")
+
+
+def _write(directory, name, text):
+    path = directory / name
+    path.write_text(text)
+    return path
+
+
+def _demo_csv(rows=5, quaternion=False, torque=False):
+    """A small valid demonstration file's text, as a DataFrame to spoil."""
+    table = {"time": np.arange(rows) * 0.01, "x": np.linspace(0, 0.01, rows), "y": 0.0, "z": 0.1}
+    if quaternion:
+        table.update(qx=0.0, qy=0.0, qz=0.0, qw=1.0)
+    table.update(fx=0.0, fy=0.0, fz=np.linspace(0, 5, rows))
+    if torque:
+        table.update(tx=0.0, ty=0.0, tz=0.0)
+    return pd.DataFrame(table)
+
+
+def _bad_demo(kind):
+    """(file text, what the one error line must contain besides the file name)."""
+    frame = _demo_csv()
+    if kind == "missing column":
+        return frame.drop(columns="fz").to_csv(index=False), "column 'fz'"
+    if kind == "nan":
+        frame.loc[2, "y"] = np.nan
+        return frame.to_csv(index=False, na_rep="nan"), "column 'y' and row 3"
+    if kind == "inf":
+        frame.loc[3, "fx"] = np.inf
+        return frame.to_csv(index=False), "column 'fx' and row 4"
+    if kind == "time not increasing":
+        frame.loc[3, "time"] = frame.loc[2, "time"]
+        return frame.to_csv(index=False), "column 'time' and row 4"
+    if kind == "empty":
+        return "", "file is empty"
+    if kind == "header only":
+        return ",".join(frame.columns) + "\n", "no data rows"
+    if kind == "text value":
+        frame = frame.astype(object)
+        frame.loc[1, "z"] = "ten"
+        return frame.to_csv(index=False), "column 'z' and row 2"
+    if kind == "non-unit quaternion":
+        frame = _demo_csv(quaternion=True)
+        frame.loc[2, "qw"] = 2.0
+        return frame.to_csv(index=False), "row 3"
+    if kind == "columns differ from the model's":
+        return _demo_csv(torque=True).to_csv(index=False), "'tx', 'ty', 'tz'"
+    raise AssertionError(kind)
+
+
+DEMO_PROBLEMS = [
+    "missing column", "nan", "inf", "time not increasing", "empty", "header only", "text value",
+    "non-unit quaternion", "columns differ from the model's",
+]
+
+
+@pytest.mark.parametrize("kind", DEMO_PROBLEMS)
+def test_bad_demonstration_gives_one_line_and_no_output(workspace, kind, tmp_path):
+    directory, _, model_path = workspace
+    text, where = _bad_demo(kind)
+    bad = _write(tmp_path, "bad.csv", text)
+    out = tmp_path / "labels.csv"
+    result = phasemodels("segment", model_path, bad, "--out", out, cwd=tmp_path)
+    _assert_bad_input(result, str(bad), where.replace(" and ", ", "))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]  # no output, no temporary file
+
+
+def _assert_bad_input(result, *fragments):
+    """Exit status 2, nothing on stdout, exactly one stderr line holding every fragment, no traceback."""
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+def test_bad_input_of_fit_leaves_no_model(workspace, tmp_path):
+    _, paths, _ = workspace
+    text, _ = _bad_demo("nan")
+    bad = _write(tmp_path, "bad.csv", text)
+    out = tmp_path / "model.safetensors"
+    result = phasemodels("fit", paths[0], bad, "--phases", 2, "--out", out, cwd=tmp_path)
+    _assert_bad_input(result, str(bad), "column 'y', row 3")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]
+
+
+@pytest.mark.parametrize("kind", ["truncated", "unknown version"])
+def test_bad_model_file_gives_one_line_and_no_output(workspace, kind, tmp_path):
+    directory, paths, model_path = workspace
+    bad = tmp_path / "model.safetensors"
+    if kind == "truncated":
+        data = model_path.read_bytes()
+        bad.write_bytes(data[: len(data) // 2])
+        where = "not a readable safetensors model file"
+    else:
+        with safe_open(str(model_path), framework="pt") as handle:
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}
+            metadata = dict(handle.metadata(), format_version="2")
+        save_file(tensors, str(bad), metadata=metadata)
+        where = "version '2'"
+    out = tmp_path / "labels.csv"
+    result = phasemodels("segment", bad, paths[0], "--out", out, cwd=tmp_path)
+    _assert_bad_input(result, str(bad), where)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
