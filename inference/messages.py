@@ -189,10 +189,15 @@ def _safe_amax(x: Tensor, dims: tuple[int, ...]) -> Tensor:
 
 
 def _log_matmul_exp(a: Tensor, b: Tensor) -> Tensor:
-    """``log(exp(a) @ exp(b))`` for ``(..., K, K)`` tensors, stable and NaN-free on -inf entries."""
-    shift_a = _safe_amax(a, (-1,))[..., :, None]
-    shift_b = _safe_amax(b, (-2,))[..., None, :]
-    product = torch.matmul((a - shift_a).exp(), (b - shift_b).exp())
-    positive = product > 0
-    safe = torch.where(positive, product, torch.ones_like(product))
-    return torch.where(positive, safe.log(), torch.full_like(product, -torch.inf)) + shift_a + shift_b
+    """``log(exp(a) @ exp(b))`` for ``(..., K, K)`` tensors.
+
+    Each output entry is shifted by its own largest term, so nothing underflows
+    unless the entry itself is below the float range, and -inf entries
+    (structural zeros) give neither NaN values nor NaN gradients.
+    """
+    terms = a[..., :, :, None] + b[..., None, :, :]  # (..., K, K, K), summed over dim -2
+    shift = _safe_amax(terms, (-2,))
+    total = (terms - shift[..., None, :]).exp().sum(-2)
+    positive = total > 0
+    safe = torch.where(positive, total, torch.ones_like(total))
+    return torch.where(positive, safe.log(), torch.full_like(total, -torch.inf)) + shift

@@ -375,7 +375,7 @@ def learn_primitives(
         ``K`` primitives, ``primitives[k].phase == k``; a phase without samples gets a
         stiff, static primitive (``info["num_samples"] == 0``). ``info["order_time"]``
         holds the phase's order time of :func:`phase_order` (the sequencer's default
-        phase order).
+        phase order; ``None`` for a phase that never appears).
     """
     if isinstance(demos, Demonstration):
         demos = [demos]
@@ -415,5 +415,6 @@ def learn_primitives(
                 **options,
             )
         )
-        primitives[-1].info["order_time"] = order_times[phase]
+        # JSON has no infinity: a phase that never appears has no order time.
+        primitives[-1].info["order_time"] = order_times[phase] if math.isfinite(order_times[phase]) else None
     return primitives

@@ -64,7 +64,7 @@ def test_round_trip_gives_identical_tensors_and_posteriors(fitted, tmp_path):
 
 def test_structural_options_round_trip(fitted, tmp_path):
     _, demos, _ = fitted
-    options = {"wrench_observation": True, "ordered": True, "mirror": "x"}
+    options = {"wrench_observation": True, "ordered": True, "mirror": None}
     model = InputDrivenARHMM(2, "force+state", l2=2.0, **options)
     inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20)
     loaded, header = load_model(save_model(model, tmp_path / "options.safetensors"))
