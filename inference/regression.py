@@ -54,9 +54,10 @@ def weighted_linear_regression(
     y = targets - targets.mean(0)
     x_mean = (weights @ x) / safe_total[:, None]
     y_mean = (weights @ y) / safe_total[:, None]
-    weighted_x = weights[:, :, None] * x
-    sxx = weighted_x.transpose(1, 2) @ x - safe_total[:, None, None] * x_mean[:, :, None] * x_mean[:, None, :]
-    syx = (weighted_x.transpose(1, 2) @ y).transpose(1, 2) - safe_total[:, None, None] * y_mean[:, :, None] * x_mean[:, None, :]
+    centred_x = x[None] - x_mean[:, None, :]  # (K, n, p); centring per component keeps the scatter PSD
+    weighted_x = weights[:, :, None] * centred_x
+    sxx = weighted_x.transpose(1, 2) @ centred_x
+    syx = (weighted_x.transpose(1, 2) @ (y[None] - y_mean[:, None, :])).transpose(1, 2)
     factor = torch.linalg.cholesky(sxx + torch.diag(precision))
     coefficients = torch.cholesky_solve(syx.transpose(1, 2), factor).transpose(1, 2)
     intercepts_centred = y_mean - torch.einsum("kmp,kp->km", coefficients, x_mean)

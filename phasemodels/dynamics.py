@@ -69,7 +69,9 @@ class LinearGaussianDynamics(nn.Module):
         """Scale the prior to the valid steps of ``data`` (a :class:`~phasemodels.model.PreparedData`)."""
         regressors, increments = self._regression_data(data)
         tiny = torch.finfo(regressors.dtype).tiny
-        self.prior_precision = self.ridge * regressors.var(0).clamp_min(tiny)
+        variance = regressors.var(0)
+        # A regressor that never varies still gets a proper (if weak) prior.
+        self.prior_precision = self.ridge * variance.clamp_min(torch.finfo(variance.dtype).eps * variance.max() + tiny)
         scale = self.covariance_floor * increments.var(0).mean().clamp_min(tiny)
         self.prior_scale = scale * torch.eye(self.state_dim, dtype=regressors.dtype, device=regressors.device)
 

@@ -83,6 +83,10 @@ class InputDrivenARHMM(nn.Module):
         mirror: ``"x"``, ``"y"`` or ``"z"``: reflect each step onto one side of the plane
             through the goal normal to that axis (:mod:`phasemodels.symmetry`).
         ordered: transitions only go forward in the phase order.
+        init: k-means features for the first M-step: ``"motion"`` (state increments and
+            wrench, standardised), ``"contact"`` (contact coordinates of the wrench, see
+            :mod:`phasemodels.wrench_observation`), or ``"auto"`` (contact when the
+            model has a wrench observation term, else motion).
         dtype: float64 by default.
     """
 
@@ -97,6 +101,7 @@ class InputDrivenARHMM(nn.Module):
         wrench_observation: bool = False,
         mirror: str | None = None,
         ordered: bool = False,
+        init: str = "auto",
         dtype: torch.dtype = torch.float64,
     ):
         super().__init__()
@@ -105,7 +110,9 @@ class InputDrivenARHMM(nn.Module):
         self.n_phases = int(n_phases)
         self.features = resolve_features(transition_features)
         self.l2, self.ridge, self.covariance_floor, self.dtype = l2, ridge, covariance_floor, dtype
-        self.wrench_observation, self.mirror, self.ordered = wrench_observation, mirror, ordered
+        if init not in ("auto", "motion", "contact"):
+            raise ValueError(f"init must be 'auto', 'motion' or 'contact', not {init!r}")
+        self.wrench_observation, self.mirror, self.ordered, self.init = wrench_observation, mirror, ordered, init
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
         self.dynamics: LinearGaussianDynamics | None = None
@@ -189,15 +196,24 @@ class InputDrivenARHMM(nn.Module):
             component.set_prior(data)
         self.transitions.set_prior(data.features[mask])
         self.goal = data.batch.goal.mean(0)
-        points = torch.cat([data.increment[mask], data.wrench[mask]], -1)
-        points = (points - points.mean(0)) / points.std(0).clamp_min(torch.finfo(points.dtype).tiny)
-        labels = inference.kmeans(points, self.n_phases, generator).labels
+        labels = inference.kmeans(self._initial_points(data), self.n_phases, generator).labels
         progress = (torch.arange(mask.shape[1], device=mask.device)[None] / data.batch.num_steps[:, None])[mask]
         mean_time = torch.zeros(self.n_phases, dtype=progress.dtype).index_add_(0, labels, progress)
         mean_time = mean_time / torch.bincount(labels, minlength=self.n_phases).clamp_min(1)
         rank = torch.empty_like(labels[: self.n_phases])
         rank[mean_time.argsort()] = torch.arange(self.n_phases, device=labels.device)
         self.m_step(data, _hard_posterior(rank[labels], mask, self.n_phases, self.dtype, self.transitions.allowed))
+
+    def _initial_points(self, data: PreparedData) -> Tensor:
+        """Per-step features that k-means clusters for the first M-step."""
+        mask = data.mask
+        contact = self.init == "contact" or (self.init == "auto" and self.wrench_observation)
+        if contact:
+            observation = next(c for c in self.emissions if isinstance(c, WrenchObservation)) if self.wrench_observation else None
+            scales = WrenchObservation(1, self.dynamics.wrench_dim, 0.0, self.dtype) if observation is None else observation
+            return scales.contact_coordinates(data.wrench[mask])[0]
+        points = torch.cat([data.increment[mask], data.wrench[mask]], -1)
+        return (points - points.mean(0)) / points.std(0).clamp_min(torch.finfo(points.dtype).tiny)
 
     def potentials(self, data: PreparedData) -> HMMPotentials:
         """Log potentials of every demonstration in ``data``."""

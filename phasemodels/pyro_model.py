@@ -1,11 +1,12 @@
 """The input-driven AR-HMM as a Pyro model, written from the densities EM uses.
 
-The phases are marginalised exactly: the per-step log densities of
+The phases are marginalised exactly: the model's own log potentials (its
 :func:`~phasemodels.dynamics.linear_gaussian_log_density`,
-:func:`~phasemodels.transitions.softmax_log_initial` and
-:func:`~phasemodels.transitions.softmax_log_transition` enter Pyro's
-:class:`~pyro.distributions.DiscreteHMM` (a parallel reduction over time), so the
-Pyro model and the exact forward pass cannot disagree.
+:func:`~phasemodels.transitions.softmax_log_initial`,
+:func:`~phasemodels.transitions.softmax_log_transition`, and the wrench
+observation when the model has one), evaluated at the sampled parameters, enter
+Pyro's :class:`~pyro.distributions.DiscreteHMM` (a parallel reduction over time),
+so the Pyro model and the exact forward pass cannot disagree.
 
 Pyro sites live in standardised units, so that one optimiser step size suits all
 of them (a velocity of 4e-4 m per step and a logit weight of 10 are both O(1)
@@ -20,6 +21,8 @@ site                 shape          meaning
 ``noise_correlation`` (K, m, m)     Cholesky factor of Sigma_k's correlation (absent when m = 1)
 ``initial_weights``  (K - 1, D)     W0[1:] times the feature stds (W0[0] = 0 is the reference)
 ``transition_weights`` (K, K - 1, D) off-diagonal W[i, j] times the feature stds (W[i, i] = 0)
+``wrench_mean``      (K, w)         mu_k of the wrench observation, centred and in wrench stds
+``wrench_noise_*``   (K, w), (K, w, w) Lambda_k like Sigma_k, in wrench stds
 ==================== ============== =====================================================
 
 Physical values come back keyed like ``InputDrivenARHMM.state_dict()``
@@ -47,18 +50,8 @@ from torch import Tensor, nn
 
 from inference import HMMPotentials
 
-from .dynamics import linear_gaussian_log_density
 from .model import InputDrivenARHMM, PreparedData
-from .transitions import softmax_log_initial, softmax_log_transition
-
-STATE_KEYS = (
-    "dynamics.transition_matrix",
-    "dynamics.input_matrix",
-    "dynamics.scale_tril",
-    "transitions.initial_weights",
-    "transitions.transition_weights",
-)
-"""The model's buffers that the Pyro sites determine (``state_dict`` keys)."""
+from .wrench_observation import WrenchObservation
 
 OFFSET_PRIOR_SCALE = 10.0  # increment stds: the offset prior is weak (EM's is flat)
 NOISE_PRIOR_SCALE = 1.0  # increment stds: no phase is noisier than all increments together
@@ -94,6 +87,7 @@ class SiteScales:
         regressor_mean, regressor_scale: ``(m + w,)`` mean and std of ``[s_t, w_t]`` over valid steps.
         increment_mean, increment_scale: ``(m,)`` mean and std of ``s_{t+1} - s_t``.
         feature_scale: ``(D,)`` std of the transition features (1 for the constant and constant features).
+        wrench_mean, wrench_scale: ``(w,)`` mean and std of the wrench.
     """
 
     regressor_mean: Tensor
@@ -101,13 +95,15 @@ class SiteScales:
     increment_mean: Tensor
     increment_scale: Tensor
     feature_scale: Tensor
+    wrench_mean: Tensor
+    wrench_scale: Tensor
 
     @classmethod
     def from_data(cls, data: PreparedData) -> "SiteScales":
         """Statistics of the valid steps of ``data`` (the samples EM's priors are scaled by)."""
-        batch, mask = data.batch, data.mask
-        regressors, increments = batch.regressors[mask], batch.increments[mask]
-        features = data.features[:, :-1][mask]
+        mask = data.mask
+        regressors, increments = torch.cat([data.state[mask], data.wrench[mask]], -1), data.increment[mask]
+        features = data.features[mask]
         tiny = torch.finfo(regressors.dtype).tiny
         feature_scale = features.std(0)
         feature_scale = torch.where(feature_scale > 0, feature_scale, torch.ones_like(feature_scale))
@@ -118,6 +114,8 @@ class SiteScales:
             increments.mean(0),
             increments.std(0).clamp_min(tiny),
             feature_scale,
+            data.wrench[mask].mean(0),
+            data.wrench[mask].std(0).clamp_min(tiny),
         )
 
 
@@ -154,7 +152,7 @@ class ARHMMPyroModel:
             raise ValueError(f"priors must be None, 'em' or a mapping of site names to distributions, not {priors!r}")
         self.model, self.data, self.bayesian = model, data, bayesian
         self.scales = SiteScales.from_data(data)
-        self.site_shapes = self._site_shapes()
+        self.site_shapes = {name: tuple(value.shape) for name, value in self.initial_sites().items()}
         self.priors = self._resolve_priors(priors)
 
     # -- the Pyro models ------------------------------------------------------------------
@@ -166,7 +164,7 @@ class ARHMMPyroModel:
         if not self.bayesian or self.priors is None:
             pyro.factor("log_prior", em_log_prior(self.model, state))
         potentials = self.potentials(state)
-        log_initial, log_transition, log_likelihood, mask = potentials
+        log_initial, log_transition, log_likelihood = potentials.log_initial, potentials.log_transition, potentials.log_likelihood
         num_chains, num_steps, num_states = log_likelihood.shape
         first = log_initial[:, None, None, :].expand(num_chains, 1, num_states, num_states)
         hmm = dist.DiscreteHMM(
@@ -184,7 +182,8 @@ class ARHMMPyroModel:
         ``TraceEnum_ELBO``, which check the marginal model against an independent
         formulation.
         """
-        log_initial, log_transition, log_likelihood, _ = self.potentials(self.buffer_state())
+        potentials = self.potentials(self.buffer_state())
+        log_initial, log_transition, log_likelihood = potentials.log_initial, potentials.log_transition, potentials.log_likelihood
         num_chains, num_steps, _ = log_likelihood.shape
         chains = torch.arange(num_chains, device=log_likelihood.device)
         dummy = log_likelihood.new_zeros(num_chains)
@@ -198,24 +197,22 @@ class ARHMMPyroModel:
     def potentials(self, state: Mapping[str, Tensor]) -> HMMPotentials:
         """Log potentials of the batch under physical parameters ``state``, padding neutral.
 
-        Padded steps get log-likelihood 0 and uniform transitions, so they change
-        neither the marginal likelihood nor the most likely path of the valid steps.
+        They are the model's own :meth:`InputDrivenARHMM.potentials` (its
+        ``linear_gaussian_log_density``, ``softmax_log_initial``,
+        ``softmax_log_transition`` and any further emission) with the buffers in
+        ``state`` swapped in, so EM and Pyro evaluate one density. Padded steps get
+        log-likelihood 0 and uniform transitions, so they change neither the
+        marginal likelihood nor the most likely path of the valid steps.
         """
-        batch, mask = self.data.batch, self.data.mask
-        log_likelihood = linear_gaussian_log_density(
-            state["dynamics.transition_matrix"],
-            state["dynamics.input_matrix"],
-            state["dynamics.scale_tril"],
-            batch.state,
-            batch.wrench,
+        potentials = torch.func.functional_call(
+            _Call(self.model, "potentials"), {f"model.{key}": value for key, value in state.items()}, (self.data,)
         )
-        log_initial = softmax_log_initial(state["transitions.initial_weights"], self.data.features[:, 0])
-        log_transition = softmax_log_transition(state["transitions.transition_weights"], self.data.transition_features)
-        zero = log_likelihood.new_zeros(())
+        mask = potentials.mask
+        zero = potentials.log_likelihood.new_zeros(())
         return HMMPotentials(
-            log_initial,
-            torch.where(self.data.transition_mask[:, :, None, None], log_transition, zero),
-            torch.where(mask[:, :, None], log_likelihood, zero),
+            potentials.log_initial,
+            torch.where(mask[:, 1:, None, None], potentials.log_transition, zero),
+            torch.where(mask[:, :, None], potentials.log_likelihood, zero),
             mask,
         )
 
@@ -225,26 +222,28 @@ class ARHMMPyroModel:
         """Weakly informative priors in site units, matched to EM's where EM's are proper.
 
         * ``coefficients``: Normal(0, 1/sqrt(ridge)), EM's ridge prior with Sigma at the increments' variance;
-        * ``offset``: Normal(0, 10) (EM's is flat);
-        * ``noise_scale``: HalfNormal(1); ``noise_correlation``: LKJ-Cholesky(concentration 1);
+        * ``offset`` (and ``wrench_mean``): Normal(0, 10) (EM's are flat);
+        * ``*noise_scale``: HalfNormal(1); ``*noise_correlation``: LKJ-Cholesky(concentration 1);
         * weights: Normal(0, 1/sqrt(l2)), exactly EM's L2 prior on standardised features.
         """
         like = self.scales.regressor_mean
-        shapes = self.site_shapes
-
-        def normal(name: str, scale: float) -> dist.Distribution:
-            return dist.Normal(like.new_zeros(()), like.new_tensor(scale)).expand(shapes[name]).to_event(len(shapes[name]))
-
-        priors = {
-            "coefficients": normal("coefficients", 1.0 / math.sqrt(self.model.ridge)),
-            "offset": normal("offset", OFFSET_PRIOR_SCALE),
-            "noise_scale": dist.HalfNormal(like.new_tensor(NOISE_PRIOR_SCALE)).expand(shapes["noise_scale"]).to_event(2),
-            "initial_weights": normal("initial_weights", 1.0 / math.sqrt(self.model.l2)),
-            "transition_weights": normal("transition_weights", 1.0 / math.sqrt(self.model.l2)),
+        scales = {
+            "coefficients": 1.0 / math.sqrt(self.model.ridge),
+            "offset": OFFSET_PRIOR_SCALE,
+            "wrench_mean": OFFSET_PRIOR_SCALE,
+            "initial_weights": 1.0 / math.sqrt(self.model.l2),
+            "transition_weights": 1.0 / math.sqrt(self.model.l2),
         }
-        if "noise_correlation" in shapes:
-            num_phases, dim = shapes["noise_correlation"][:2]
-            priors["noise_correlation"] = dist.LKJCholesky(dim, like.new_tensor(1.0)).expand((num_phases,)).to_event(1)
+        priors: dict[str, dist.Distribution] = {}
+        for name, shape in self.site_shapes.items():
+            if name in scales:
+                base = dist.Normal(like.new_zeros(()), like.new_tensor(scales[name]))
+            elif name.endswith("noise_scale"):
+                base = dist.HalfNormal(like.new_tensor(NOISE_PRIOR_SCALE))
+            else:  # a correlation's Cholesky factor per phase
+                base = dist.LKJCholesky(shape[-1], like.new_tensor(1.0))
+            batch = shape[: len(shape) - len(base.event_shape)]
+            priors[name] = base.expand(batch).to_event(len(batch))
         return priors
 
     def _resolve_priors(self, priors) -> dict[str, dist.Distribution] | None:
@@ -254,7 +253,7 @@ class ARHMMPyroModel:
         for name, prior in (priors or {}).items():
             if name not in resolved:
                 raise ValueError(f"priors: unknown site {name!r}; the sites are {sorted(resolved)}")
-            if tuple(prior.batch_shape + prior.event_shape) != self.site_shapes[name] or prior.batch_shape:
+            if tuple(prior.event_shape) != self.site_shapes[name] or prior.batch_shape:
                 raise ValueError(
                     f"priors[{name!r}] must have event shape {self.site_shapes[name]} and no batch shape, "
                     f"got batch {tuple(prior.batch_shape)} and event {tuple(prior.event_shape)}"
@@ -264,26 +263,10 @@ class ARHMMPyroModel:
 
     # -- sites <-> physical parameters ---------------------------------------------------
 
-    def _site_shapes(self) -> dict[str, tuple[int, ...]]:
-        dyn, tr = self.model.dynamics, self.model.transitions
-        k, m, p, d = dyn.num_phases, dyn.state_dim, dyn.state_dim + dyn.wrench_dim, tr.feature_dim
-        shapes = {
-            "coefficients": (k, m, p),
-            "offset": (k, m),
-            "noise_scale": (k, m),
-            "noise_correlation": (k, m, m),
-            "initial_weights": (k - 1, d),
-            "transition_weights": (k, k - 1, d),
-        }
-        if m == 1:
-            del shapes["noise_correlation"]
-        return shapes
-
     def _parameter_sites(self) -> dict[str, Tensor]:
-        initial = self.initial_sites()
         sites = {}
-        for name, value in initial.items():
-            support = SITE_SUPPORTS[name]
+        for name, value in self.initial_sites().items():
+            support = _support(name)
             if not self.bayesian:
                 sites[name] = pyro.param(name, value, constraint=support)
             elif self.priors is None:
@@ -292,10 +275,32 @@ class ARHMMPyroModel:
                 sites[name] = pyro.sample(name, self.priors[name])
         return sites
 
+    @property
+    def state_keys(self) -> tuple[str, ...]:
+        """The ``state_dict`` keys the sites determine."""
+        keys = (
+            "dynamics.transition_matrix",
+            "dynamics.input_matrix",
+            "dynamics.scale_tril",
+            "transitions.initial_weights",
+            "transitions.transition_weights",
+        )
+        if self.wrench_prefix is not None:
+            keys += (f"{self.wrench_prefix}.mean", f"{self.wrench_prefix}.scale_tril")
+        return keys
+
+    @property
+    def wrench_prefix(self) -> str | None:
+        """Module path of the model's wrench observation, or None without one."""
+        for name, module in self.model.named_modules():
+            if isinstance(module, WrenchObservation):
+                return name
+        return None
+
     def buffer_state(self) -> dict[str, Tensor]:
         """The model's current physical parameters, keyed like its ``state_dict``."""
         state = self.model.state_dict()
-        return {key: state[key] for key in STATE_KEYS}
+        return {key: state[key] for key in self.state_keys}
 
     def initial_sites(self) -> dict[str, Tensor]:
         """Site values equivalent to the model's current buffers (the initialisation of SVI).
@@ -308,16 +313,11 @@ class ARHMMPyroModel:
         eye = torch.eye(m, dtype=dyn.transition_matrix.dtype, device=dyn.transition_matrix.device)
         physical = torch.cat([dyn.transition_matrix - eye, dyn.input_matrix[:, :, :-1]], -1)
         centred_offset = dyn.input_matrix[:, :, -1] + physical @ scales.regressor_mean
-        covariance = dyn.covariance / (scales.increment_scale[:, None] * scales.increment_scale[None, :])
-        noise_scale = torch.diagonal(covariance, dim1=-2, dim2=-1).sqrt()
         sites = {
             "coefficients": physical * scales.regressor_scale / scales.increment_scale[:, None],
             "offset": (centred_offset - scales.increment_mean) / scales.increment_scale,
-            "noise_scale": noise_scale,
-            "noise_correlation": torch.linalg.cholesky(covariance) / noise_scale[:, :, None],
         }
-        if m == 1:
-            del sites["noise_correlation"]
+        sites.update(_covariance_sites("noise", dyn.scale_tril, scales.increment_scale))
         initial = tr.initial_weights - tr.initial_weights[:1]
         k = tr.num_phases
         diagonal = tr.transition_weights[torch.arange(k), torch.arange(k)]
@@ -325,6 +325,10 @@ class ARHMMPyroModel:
         off_diagonal = ~torch.eye(k, dtype=torch.bool, device=transition.device)
         sites["initial_weights"] = initial[1:] * scales.feature_scale
         sites["transition_weights"] = transition[off_diagonal].reshape(k, k - 1, -1) * scales.feature_scale
+        if self.wrench_prefix is not None:
+            wrench = self.model.get_submodule(self.wrench_prefix)
+            sites["wrench_mean"] = (wrench.mean - scales.wrench_mean) / scales.wrench_scale
+            sites.update(_covariance_sites("wrench_noise", wrench.scale_tril, scales.wrench_scale))
         return sites
 
     def state_from_sites(self, sites: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -336,58 +340,76 @@ class ARHMMPyroModel:
         centred_offset = scales.increment_mean + scales.increment_scale * sites["offset"]
         offset = centred_offset - physical @ scales.regressor_mean
         eye = torch.eye(m, dtype=coefficients.dtype, device=coefficients.device)
-        correlation = sites["noise_correlation"] if m > 1 else torch.ones_like(sites["noise_scale"][..., None])
-        scale_tril = scales.increment_scale[:, None] * sites["noise_scale"][..., None] * correlation
         initial = sites["initial_weights"] / scales.feature_scale
         transition = sites["transition_weights"] / scales.feature_scale
-        return {
+        state = {
             "dynamics.transition_matrix": eye + physical[..., :m],
             "dynamics.input_matrix": torch.cat([physical[..., m:], offset[..., None]], -1),
-            "dynamics.scale_tril": scale_tril,
+            "dynamics.scale_tril": _scale_tril("noise", sites, scales.increment_scale),
             "transitions.initial_weights": torch.cat([torch.zeros_like(initial[:1]), initial], 0),
             "transitions.transition_weights": _insert_diagonal_zeros(transition),
         }
+        if self.wrench_prefix is not None:
+            state[f"{self.wrench_prefix}.mean"] = scales.wrench_mean + scales.wrench_scale * sites["wrench_mean"]
+            state[f"{self.wrench_prefix}.scale_tril"] = _scale_tril("wrench_noise", sites, scales.wrench_scale)
+        return state
 
     def load(self, state: Mapping[str, Tensor]) -> None:
         """Write physical parameters (``state_dict`` keys, e.g. a posterior mean) into the model."""
         load_state(self.model, state)
 
 
-SITE_SUPPORTS = {
-    "coefficients": constraints.real,
-    "offset": constraints.real,
-    "noise_scale": constraints.positive,
-    "noise_correlation": constraints.corr_cholesky,
-    "initial_weights": constraints.real,
-    "transition_weights": constraints.real,
-}
+def _support(name: str) -> constraints.Constraint:
+    if name.endswith("noise_scale"):
+        return constraints.positive
+    if name.endswith("noise_correlation"):
+        return constraints.corr_cholesky
+    return constraints.real
+
+
+def _covariance_sites(prefix: str, scale_tril: Tensor, unit: Tensor) -> dict[str, Tensor]:
+    """Standard deviations (in ``unit``) and the correlation's Cholesky factor of ``L L^T``.
+
+    A one-dimensional covariance has no correlation site.
+    """
+    covariance = scale_tril @ scale_tril.transpose(-1, -2) / (unit[:, None] * unit[None, :])
+    std = torch.diagonal(covariance, dim1=-2, dim2=-1).sqrt()
+    sites = {f"{prefix}_scale": std}
+    if unit.shape[0] > 1:
+        sites[f"{prefix}_correlation"] = torch.linalg.cholesky(covariance) / std[..., None]
+    return sites
+
+
+def _scale_tril(prefix: str, sites: Mapping[str, Tensor], unit: Tensor) -> Tensor:
+    """Physical Cholesky factor from the sites of :func:`_covariance_sites`."""
+    std = sites[f"{prefix}_scale"]
+    correlation = sites.get(f"{prefix}_correlation", torch.ones_like(std[..., None]))
+    return unit[:, None] * std[..., None] * correlation
 
 
 def load_state(model: nn.Module, state: Mapping[str, Tensor]) -> None:
-    """Replace some of ``model``'s buffers (``state_dict`` keys) by detached copies of ``state``."""
-    full = model.state_dict()
-    unknown = set(state) - set(full)
+    """Copy ``state`` (some ``state_dict`` entries) into ``model``'s buffers, leaving the others."""
+    unknown = set(state) - set(model.state_dict())
     if unknown:
         raise ValueError(f"state has keys the model does not: {sorted(unknown)}")
-    full.update({key: value.detach().clone() for key, value in state.items()})
-    model.load_state_dict(full)
+    with torch.no_grad():
+        model.load_state_dict({key: value.detach() for key, value in state.items()}, strict=False)
 
 
 def em_log_prior(model: nn.Module, state: Mapping[str, Tensor]) -> Tensor:
     """``model.log_prior()`` evaluated at the physical parameters ``state`` (differentiably)."""
-    holder = _LogPrior(model)
-    return torch.func.functional_call(holder, {f"model.{key}": value for key, value in state.items()}, ())
+    return torch.func.functional_call(_Call(model, "log_prior"), {f"model.{key}": value for key, value in state.items()}, ())
 
 
-class _LogPrior(nn.Module):
-    """Holds a model so that ``functional_call`` can swap its buffers while calling ``log_prior``."""
+class _Call(nn.Module):
+    """Calls one method of a model, so that ``functional_call`` can swap the model's buffers meanwhile."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: nn.Module, method: str):
         super().__init__()
-        self.model = model
+        self.model, self.method = model, method
 
-    def forward(self) -> Tensor:
-        return self.model.log_prior()
+    def forward(self, *args):
+        return getattr(self.model, self.method)(*args)
 
 
 def _insert_diagonal_zeros(off_diagonal: Tensor) -> Tensor:

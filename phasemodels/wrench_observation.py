@@ -1,6 +1,13 @@
-"""A phase-dependent Gaussian over the measured wrench: contact phases differ in what they feel.
+"""A phase-dependent density over the measured wrench: contact phases differ in what they feel.
 
-    w_t | rho_t = k  ~  N(mu_k, Lambda_k)
+    c(w_t) | rho_t = k  ~  N(mu_k, Lambda_k),   c(f) = f / |f| * f0 log(1 + |f| / f0)
+
+The Gaussian lives on contact coordinates: the force (and, separately, the torque)
+keeps its direction while its magnitude is compressed logarithmically beyond the
+scale ``f0``. Sensor noise in free space (a fraction of ``f0``) then sits near the
+origin while every contact, light or firm, lies far out along its own direction,
+so a contact state is one cluster whatever the pressing force. The map is
+invertible and its log-Jacobian is added, so this is an exact density of ``w_t``.
 
 With it the model explains ``p(s_{t+1}, w_t | ...)``: free motion (no force) and
 the contact phases (force along different normals) become distinguishable even
@@ -25,9 +32,18 @@ class WrenchObservation(nn.Module):
 
     observed_early = True
 
-    def __init__(self, num_phases: int, wrench_dim: int, covariance_floor: float, dtype: torch.dtype):
+    def __init__(
+        self,
+        num_phases: int,
+        wrench_dim: int,
+        covariance_floor: float,
+        dtype: torch.dtype,
+        force_scale: float = 1.0,
+        torque_scale: float = 0.1,
+    ):
         super().__init__()
         self.num_phases, self.wrench_dim, self.covariance_floor = num_phases, wrench_dim, covariance_floor
+        self.force_scale, self.torque_scale = force_scale, torque_scale
         eye = torch.eye(wrench_dim, dtype=dtype)
         self.register_buffer("mean", torch.zeros(num_phases, wrench_dim, dtype=dtype))
         self.register_buffer("scale_tril", eye.expand(num_phases, wrench_dim, wrench_dim).clone())
@@ -38,20 +54,36 @@ class WrenchObservation(nn.Module):
         """``(K, w, w)`` Lambda_k."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
+    def contact_coordinates(self, wrench: Tensor) -> tuple[Tensor, Tensor]:
+        """``c(w) (..., w)`` and the log-Jacobian ``log |det dc/dw| (...)``."""
+        parts, log_jacobian = [], torch.zeros_like(wrench[..., 0])
+        for start, scale in ((0, self.force_scale), (3, self.torque_scale)):
+            vector = wrench[..., start : start + 3]
+            if vector.shape[-1] == 0:
+                continue
+            magnitude = torch.linalg.vector_norm(vector, dim=-1, keepdim=True)
+            compressed = scale * torch.log1p(magnitude / scale)
+            ratio = torch.where(magnitude > 0, compressed / magnitude.clamp_min(torch.finfo(wrench.dtype).tiny), torch.ones_like(magnitude))
+            parts.append(vector * ratio)
+            dim = vector.shape[-1]
+            log_jacobian = log_jacobian - torch.log1p(magnitude / scale)[..., 0] + (dim - 1) * ratio.log()[..., 0]
+        return torch.cat(parts, -1), log_jacobian
+
     def set_prior(self, data) -> None:
-        """Scale the covariance floor to the wrench of the valid steps of ``data``."""
-        wrench = data.wrench[data.mask]
+        """Scale the covariance floor to the contact coordinates of the valid steps of ``data``."""
+        wrench, _ = self.contact_coordinates(data.wrench[data.mask])
         scale = self.covariance_floor * wrench.var(0).mean().clamp_min(torch.finfo(wrench.dtype).tiny)
         self.prior_scale = scale * torch.eye(self.wrench_dim, dtype=wrench.dtype, device=wrench.device)
 
     def log_likelihood(self, data) -> Tensor:
-        """``(N, T, K)`` log N(w_t; mu_k, Lambda_k)."""
+        """``(N, T, K)`` log density of w_t: the Gaussian of c(w_t) plus the log-Jacobian."""
+        coordinates, log_jacobian = self.contact_coordinates(data.wrench)
         normal = torch.distributions.MultivariateNormal(self.mean, scale_tril=self.scale_tril, validate_args=False)
-        return normal.log_prob(data.wrench[..., None, :])
+        return normal.log_prob(coordinates[..., None, :]) + log_jacobian[..., None]
 
     def m_step(self, data, weights: Tensor) -> None:
-        """Weighted mean and (floored) covariance from phase ``weights (K, n)``."""
-        wrench = data.wrench[data.mask]
+        """Weighted mean and (floored) covariance of c(w) from phase ``weights (K, n)``."""
+        wrench, _ = self.contact_coordinates(data.wrench[data.mask])
         no_inputs = wrench[:, :0]
         fit = weighted_linear_regression(no_inputs, wrench, weights, no_inputs.new_zeros(0), self.prior_scale)
         self.mean = fit.intercepts

@@ -264,20 +264,30 @@ def phase_samples(
     return {key: np.concatenate([row[key] for row in rows]) for key in rows[0]}
 
 
-def phase_order(labels: Sequence[np.ndarray], num_phases: int) -> tuple[list[int], list[float]]:
+def phase_order(labels: Sequence[np.ndarray], num_phases: int, min_run: int = 5) -> tuple[list[int], list[float]]:
     """The order in which phases appear in a segmentation, and each phase's order time.
 
-    A phase's order time is the median over demonstrations of the fraction of the
-    demonstration elapsed at its first step (demonstrations without the phase do not
-    vote; a phase that never appears gets ``inf`` and comes last). Returns the phases
-    sorted by order time and the order times ``(K,)``.
+    A phase *appears* where it first lasts ``min_run`` consecutive steps (a few stray
+    labels do not count; a phase that never lasts that long appears at its first
+    step). Its order time is the median over demonstrations of the fraction of the
+    demonstration elapsed there (demonstrations without the phase do not vote; a
+    phase that never appears gets ``inf`` and comes last). Returns the phases sorted
+    by order time and the order times ``(K,)``.
     """
     firsts: list[list[float]] = [[] for _ in range(num_phases)]
     for label in labels:
         label = np.asarray(label)
+        if label.size == 0:
+            continue
+        run_starts = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+        run_lengths = np.diff(np.r_[run_starts, len(label)])
         for phase in np.unique(label):
-            if 0 <= phase < num_phases:
-                firsts[int(phase)].append(float(np.argmax(label == phase)) / max(len(label) - 1, 1))
+            if not 0 <= phase < num_phases:
+                continue
+            mine = label[run_starts] == phase
+            long_runs = run_starts[mine & (run_lengths >= min_run)]
+            first = long_runs[0] if len(long_runs) else run_starts[mine][0]
+            firsts[int(phase)].append(float(first) / max(len(label) - 1, 1))
     times = [float(np.median(first)) if first else math.inf for first in firsts]
     return sorted(range(num_phases), key=lambda phase: (times[phase], phase)), times
 

@@ -210,13 +210,26 @@ def primitives_from_dict(values: Mapping[str, Any]) -> list[ImpedancePrimitive]:
 class PrimitiveExecutor:
     """Steps one primitive of a list at a time, switching gains and setpoints smoothly.
 
+    The setpoint is kept at most ``max_lead`` ahead of the measured state along the
+    primitive's direction (``max_angular_lead`` for rotation): when the environment
+    stops the tool, the spring force stops growing at about ``k_s max_lead`` instead of
+    rising without bound until the next phase is detected. (Not in the papers; a
+    safety margin for a late switch.)
+
     Args:
         primitives: the primitives, indexed by phase.
         time_constant: ``tau`` in s of the exponential approach to a new primitive's
             gains and setpoint (0: switch at once).
+        max_lead: m, ``inf`` for none; max_angular_lead: rad.
     """
 
-    def __init__(self, primitives: Sequence[ImpedancePrimitive], time_constant: float = 0.05):
+    def __init__(
+        self,
+        primitives: Sequence[ImpedancePrimitive],
+        time_constant: float = 0.05,
+        max_lead: float = 0.03,
+        max_angular_lead: float = 0.3,
+    ):
         if not primitives:
             raise ValueError("primitives: need at least one primitive")
         dims = {primitive.state_dim for primitive in primitives}
@@ -224,8 +237,12 @@ class PrimitiveExecutor:
             raise ValueError("primitives: all primitives must have the same state layout (rotational or not)")
         if not (math.isfinite(time_constant) and time_constant >= 0.0):
             raise ValueError(f"time_constant must be a finite non-negative number, got {time_constant!r}")
+        for name, value in (("max_lead", max_lead), ("max_angular_lead", max_angular_lead)):
+            if not value > 0:
+                raise ValueError(f"{name} must be positive, got {value!r}")
         self.primitives = list(primitives)
         self.time_constant = float(time_constant)
+        self.max_lead, self.max_angular_lead = float(max_lead), float(max_angular_lead)
         self.state_dim = dims.pop()
         self.active: int | None = None
         self._target_setpoint = np.zeros(self.state_dim)
@@ -267,8 +284,19 @@ class PrimitiveExecutor:
             raise RuntimeError("no active primitive: call switch() first")
         primitive = self.primitives[self.active]
         command = wrench_of(primitive._gain + self._gain_offset, state, self._target_setpoint + self._setpoint_offset)
-        self._target_setpoint = primitive.advance(self._target_setpoint, dt)
+        self._target_setpoint = self._leash(primitive, primitive.advance(self._target_setpoint, dt), state)
         decay = math.exp(-dt / self.time_constant) if self.time_constant > 0 else 0.0
         self._setpoint_offset *= decay
         self._gain_offset *= decay
         return command
+
+    def _leash(self, primitive: ImpedancePrimitive, setpoint: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """``setpoint`` with its lead over ``state`` along the primitive's directions capped."""
+        lead = float(primitive.direction @ (setpoint[:3] - state[:3]))
+        if lead > self.max_lead:
+            setpoint[:3] -= (lead - self.max_lead) * primitive.direction
+        if primitive.rotational:
+            angular_lead = float(primitive.angular_direction @ (setpoint[3:] - state[3:]))
+            if angular_lead > self.max_angular_lead:
+                setpoint[3:] -= (angular_lead - self.max_angular_lead) * primitive.angular_direction
+        return setpoint

@@ -16,12 +16,19 @@ Phase decision rule. Phases are ranked by ``phase_order`` (default: the order in
 which they first appear in the training segmentation, ``info["order_time"]`` of the
 primitives). The predictive argmax ``j`` replaces the current phase ``c`` when
 
-* ``j`` comes later in the order than ``c`` and has been the argmax for
-  ``confirm_ticks`` consecutive ticks (skipping phases is allowed), or
+* ``j`` comes later in the order than ``c``: once the argmax has been later than
+  ``c`` for ``confirm_ticks`` consecutive ticks, the *next* phase in the order
+  becomes active (one phase at a time: the tasks pass through every phase, and an
+  impact can make the filter overshoot, e.g. to the corner phase when the box
+  meets the first wall), or
 * ``j`` comes earlier and its probability has been at least ``backward_confidence``
   for ``backward_ticks`` consecutive ticks (the model says so with high confidence).
 
-The first tick starts in the argmax phase. The controller acts on the predictive
+After a switch (and at the start) the phase stays for ``dwell_ticks`` ticks before
+the rule looks again: a new primitive starts at rest, and a tool at rest in contact
+looks like the final, static phase to the filter until the primitive has it moving.
+A run starts in the first phase of the order (a task starts at its beginning; if
+the robot starts further on, the forward rule gets there). The controller acts on the predictive
 probabilities, never on the filtered ones: the step about to happen has no
 observation yet.
 
@@ -33,12 +40,14 @@ from __future__ import annotations
 
 import math
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import pandas as pd
+import torch
 from scipy.spatial.transform import Rotation
 
 import inference
@@ -47,13 +56,14 @@ from robot.backend import Backend, RobotReading
 from robot.primitives import ImpedancePrimitive, PrimitiveExecutor
 from robot.safety import SafetyLimits
 
-__all__ = ["PhaseDecider", "RunLog", "Sequencer"]
+__all__ = ["PhaseDecider", "RunLog", "Sequencer", "default_phase_order", "single_threaded_torch"]
 
 POSITION = ("x", "y", "z")
 QUATERNION = ("qx", "qy", "qz", "qw")
 FORCE = ("fx", "fy", "fz")
 TORQUE = ("tx", "ty", "tz")
 COMMANDED = tuple(f"commanded_{name}" for name in FORCE + TORQUE)
+_LOG_KEYS = ("time", "position", "orientation", "wrench", "commanded", "phase", "probabilities", "true_phase")
 
 
 class PhaseDecider:
@@ -61,47 +71,57 @@ class PhaseDecider:
 
     Args:
         order: the phases in their task order (a permutation of ``0..K-1``).
-        confirm_ticks: ticks a later phase must stay the argmax.
+        confirm_ticks: ticks the argmax must stay later than the current phase.
+        dwell_ticks: ticks a phase stays active after a switch before the rule looks again.
         backward_confidence: probability an earlier phase needs to be switched back to.
         backward_ticks: ticks it must keep that probability.
     """
 
-    def __init__(self, order: Sequence[int], confirm_ticks: int = 3, backward_confidence: float = 0.99, backward_ticks: int = 20):
+    def __init__(
+        self,
+        order: Sequence[int],
+        confirm_ticks: int = 3,
+        backward_confidence: float = 0.99,
+        backward_ticks: int = 20,
+        dwell_ticks: int = 20,
+    ):
         order = [int(phase) for phase in order]
         if sorted(order) != list(range(len(order))):
             raise ValueError(f"phase_order must be a permutation of 0..{len(order) - 1}, got {order}")
-        if confirm_ticks < 1 or backward_ticks < 1:
-            raise ValueError("confirm_ticks and backward_ticks must be at least 1")
+        if confirm_ticks < 1 or backward_ticks < 1 or dwell_ticks < 0:
+            raise ValueError("confirm_ticks and backward_ticks must be at least 1, dwell_ticks at least 0")
         if not 0.5 < backward_confidence <= 1.0:
             raise ValueError(f"backward_confidence must lie in (0.5, 1], got {backward_confidence}")
         self.order = order
         self.rank = np.empty(len(order), dtype=np.int64)
         self.rank[order] = np.arange(len(order))
         self.confirm_ticks, self.backward_confidence, self.backward_ticks = confirm_ticks, backward_confidence, backward_ticks
-        self.phase: int | None = None
+        self.dwell_ticks = dwell_ticks
+        self._dwell = 0
+        self.phase: int = order[0]
         self._candidate = -1
         self._streak = 0
 
     def decide(self, probabilities: np.ndarray) -> int:
         """The phase to run now, given the predictive probabilities ``(K,)``."""
         best = int(np.argmax(probabilities))
-        if self.phase is None:
-            self.phase = best
-            return best
-        if best == self.phase:
-            self._candidate, self._streak = -1, 0
+        rank = self.rank
+        self._dwell += 1
+        if self._dwell <= self.dwell_ticks:
             return self.phase
-        forward = self.rank[best] > self.rank[self.phase]
-        counts = forward or probabilities[best] >= self.backward_confidence
-        if counts and best == self._candidate:
-            self._streak += 1
-        elif counts:
-            self._candidate, self._streak = best, 1
+        if rank[best] > rank[self.phase]:
+            candidate = self.order[rank[self.phase] + 1]
+            needed = self.confirm_ticks
+        elif rank[best] < rank[self.phase] and probabilities[best] >= self.backward_confidence:
+            candidate, needed = best, self.backward_ticks
         else:
             self._candidate, self._streak = -1, 0
-        if self._streak >= (self.confirm_ticks if forward else self.backward_ticks):
-            self.phase = best
-            self._candidate, self._streak = -1, 0
+            return self.phase
+        self._streak = self._streak + 1 if candidate == self._candidate else 1
+        self._candidate = candidate
+        if self._streak >= needed:
+            self.phase = candidate
+            self._candidate, self._streak, self._dwell = -1, 0, 0
         return self.phase
 
 
@@ -182,7 +202,8 @@ class Sequencer:
         model: a fitted model with the :class:`inference.OnlineModel` protocol and
             ``state_names``/``wrench_names`` (an :class:`phasemodels.InputDrivenARHMM`).
         primitives: one :class:`ImpedancePrimitive` per phase, indexed by phase.
-        backend: the robot (:class:`robot.backend.Backend`).
+        backend: the robot (:class:`robot.backend.Backend`); ``None`` when the sequencer
+            is only stepped by :func:`robot.simulated_batch.run_batch`.
         limits: the :class:`SafetyLimits`.
         phase_order: the phases in task order; default from the primitives'
             ``info["order_time"]`` (phases without one last), else ``0..K-1``.
@@ -190,24 +211,28 @@ class Sequencer:
             default the model's ``orientation_reference`` if it has one, else the
             first reading's orientation.
         switch_time_constant: ``tau`` of the smooth switch, s.
+        max_lead: how far (m) the setpoint may run ahead of the tool (:class:`PrimitiveExecutor`).
         success_hold: seconds ``backend.success()`` must hold before the run ends.
-        confirm_ticks, backward_confidence, backward_ticks: the decision rule.
+        confirm_ticks, backward_confidence, backward_ticks, dwell_ticks: the decision
+            rule (:class:`PhaseDecider`).
     """
 
     def __init__(
         self,
         model,
         primitives: Sequence[ImpedancePrimitive],
-        backend: Backend,
+        backend: Backend | None,
         limits: SafetyLimits | None = None,
         phase_order: Sequence[int] | None = None,
         *,
         orientation_reference=None,
         switch_time_constant: float = 0.05,
+        max_lead: float = 0.03,
         success_hold: float = 0.1,
         confirm_ticks: int = 3,
         backward_confidence: float = 0.99,
         backward_ticks: int = 20,
+        dwell_ticks: int = 20,
     ):
         num_phases = model.num_states
         if len(primitives) != num_phases:
@@ -228,11 +253,12 @@ class Sequencer:
         self.limits = limits or SafetyLimits()
         self.wrench_dim = len(wrench_names)
         self.success_hold = float(success_hold)
-        self.decider = PhaseDecider(phase_order, confirm_ticks, backward_confidence, backward_ticks)
-        self.executor = PrimitiveExecutor(self.primitives, switch_time_constant)
+        self.decider = PhaseDecider(phase_order, confirm_ticks, backward_confidence, backward_ticks, dwell_ticks)
+        self.executor = PrimitiveExecutor(self.primitives, switch_time_constant, max_lead)
         self.filter = inference.PhaseFilter(model)
         reference = orientation_reference if orientation_reference is not None else getattr(model, "orientation_reference", None)
-        self._reference = None if reference is None else _reference_rotation(reference)
+        self._given_reference = None if reference is None else _reference_rotation(reference)
+        self.reset()
 
     def model_state(self, reading: RobotReading) -> np.ndarray:
         """``(m,)`` the reading's state in the model's layout."""
@@ -243,54 +269,65 @@ class Sequencer:
         chart = (Rotation.from_quat(reading.orientation) * self._reference.inv()).as_rotvec()
         return np.concatenate([reading.position, chart])
 
-    def run(self) -> RunLog:
-        """Drive the backend until success, a limit, or its end; returns the :class:`RunLog`."""
-        backend, limits = self.backend, self.limits
-        period = float(backend.control_period)
-        has_success = callable(getattr(backend, "success", None))
-        rows: dict[str, list] = {key: [] for key in ("time", "position", "orientation", "wrench", "commanded", "phase", "probabilities", "true_phase")}
-        previous_position = None
-        start_time = None
-        success_since = None
-        reason = "backend ended"
-        while backend.tick():
-            reading = backend.read()
-            start_time = reading.time if start_time is None else start_time
-            elapsed = reading.time - start_time
-            state = self.model_state(reading)
-            wrench = np.asarray(reading.wrench, dtype=np.float64)
-            probabilities = self.filter.update(state, wrench[: self.wrench_dim]).detach().cpu().numpy()
-            phase = self.decider.decide(probabilities)
-            if phase != self.executor.active:
-                self.executor.switch(phase, state)
-            position = np.asarray(reading.position, dtype=np.float64)
-            speed = 0.0 if previous_position is None else float(np.linalg.norm(position - previous_position)) / period
-            previous_position = position
-            violation = limits.violation(elapsed, position, wrench[:3], speed)
-            command = np.zeros(6) if violation else self.executor.step(state, period)
-            backend.send(command)
-            rows["time"].append(reading.time)
-            rows["position"].append(position)
-            rows["orientation"].append(np.asarray(reading.orientation, dtype=np.float64))
-            rows["wrench"].append(wrench)
-            rows["commanded"].append(command)
-            rows["phase"].append(phase)
-            rows["probabilities"].append(probabilities)
-            rows["true_phase"].append(-1 if reading.phase is None else int(reading.phase))
-            if violation:
-                reason = violation
-                break
-            if has_success and backend.success():
-                success_since = reading.time if success_since is None else success_since
-                if reading.time - success_since >= self.success_hold - 1e-9:
-                    reason = "success"
-                    backend.send(np.zeros(6))
-                    break
-        else:
-            backend.send(np.zeros(6))
+    def reset(self) -> None:
+        """Forget the run so far: a fresh filter, decision, executor and log."""
+        self.filter.reset()
+        decider = self.decider
+        self.decider = PhaseDecider(
+            decider.order, decider.confirm_ticks, decider.backward_confidence, decider.backward_ticks, decider.dwell_ticks
+        )
+        self.executor = PrimitiveExecutor(self.primitives, self.executor.time_constant, self.executor.max_lead)
+        self._rows: dict[str, list] = {key: [] for key in _LOG_KEYS}
+        self._previous_position: np.ndarray | None = None
+        self._start_time: float | None = None
+        self._success_since: float | None = None
+        self._reference = self._given_reference
+        self._forces: list[float] = []
+
+    def control(self, reading: RobotReading, period: float) -> tuple[np.ndarray, str | None]:
+        """One tick of the controller: the command ``(6,)`` for ``reading`` and a stop reason.
+
+        Updates the filter, decides the phase, checks the limits and steps the primitive
+        (the command is zero once a limit is broken), and logs the tick. The reason is
+        a limit's sentence, or ``None`` to go on.
+        """
+        start_time = self._start_time = reading.time if self._start_time is None else self._start_time
+        state = self.model_state(reading)
+        wrench = np.asarray(reading.wrench, dtype=np.float64)
+        probabilities = self.filter.update(state, wrench[: self.wrench_dim]).detach().cpu().numpy()
+        phase = self.decider.decide(probabilities)
+        if phase != self.executor.active:
+            self.executor.switch(phase, state)
+        position = np.asarray(reading.position, dtype=np.float64)
+        previous, self._previous_position = self._previous_position, position
+        speed = 0.0 if previous is None else float(np.linalg.norm(position - previous)) / period
+        self._forces.append(float(np.linalg.norm(wrench[:3])))
+        window = self._forces[-max(1, int(round(self.limits.force_window / period))):]
+        violation = self.limits.violation(reading.time - start_time, position, wrench[:3], sum(window) / len(window), speed)
+        command = np.zeros(6) if violation else self.executor.step(state, period)
+        rows = self._rows
+        rows["time"].append(reading.time)
+        rows["position"].append(position)
+        rows["orientation"].append(np.asarray(reading.orientation, dtype=np.float64))
+        rows["wrench"].append(wrench)
+        rows["commanded"].append(command)
+        rows["phase"].append(phase)
+        rows["probabilities"].append(probabilities)
+        rows["true_phase"].append(-1 if reading.phase is None else int(reading.phase))
+        return command, violation
+
+    def succeeded(self, time: float, success: bool) -> bool:
+        """Whether the task has ended: ``success`` has held for :attr:`success_hold` s at ``time``."""
+        if not success:
+            return False
+        self._success_since = time if self._success_since is None else self._success_since
+        return time - self._success_since >= self.success_hold - 1e-9
+
+    def log(self, stop_reason: str, success: bool | None) -> RunLog:
+        """The :class:`RunLog` of the ticks so far."""
         k = self.model.num_states
         empty = {"position": (0, 3), "orientation": (0, 4), "wrench": (0, 6), "commanded": (0, 6), "probabilities": (0, k)}
-        arrays = {key: np.asarray(values) if values else np.zeros(empty.get(key, (0,))) for key, values in rows.items()}
+        arrays = {key: np.asarray(values) if values else np.zeros(empty.get(key, (0,))) for key, values in self._rows.items()}
         return RunLog(
             time=arrays["time"].astype(np.float64),
             position=arrays["position"],
@@ -302,10 +339,46 @@ class Sequencer:
             true_phase=arrays["true_phase"].astype(np.int64),
             rotational=self.rotational,
             torques=self.wrench_dim == 6,
-            stop_reason=reason,
-            success=bool(backend.success()) if has_success else None,
+            stop_reason=stop_reason,
+            success=success,
             info={"phase_order": list(self.decider.order)},
         )
+
+    def run(self) -> RunLog:
+        """Drive the backend until success, a limit, or its end; returns the :class:`RunLog`.
+
+        Torch runs single-threaded meanwhile (restored afterwards): the filter's tensors
+        are tiny, and waking a second OpenMP thread costs milliseconds on a loaded machine.
+        """
+        backend = self.backend
+        period = float(backend.control_period)
+        has_success = callable(getattr(backend, "success", None))
+        self.reset()
+        reason = "backend ended"
+        with single_threaded_torch():
+            while backend.tick():
+                reading = backend.read()
+                command, violation = self.control(reading, period)
+                backend.send(command)
+                if violation:
+                    reason = violation
+                    break
+                if has_success and self.succeeded(reading.time, backend.success()):
+                    reason = "success"
+                    break
+        backend.send(np.zeros(6))
+        return self.log(reason, bool(backend.success()) if has_success else None)
+
+
+@contextmanager
+def single_threaded_torch():
+    """Run torch with one intra-op thread inside the block, then restore the count."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def default_phase_order(primitives: Sequence[ImpedancePrimitive]) -> list[int]:

@@ -74,7 +74,10 @@ def test_fit_save_load_segment_matches_the_python_api(workspace):
 def test_select_prints_the_table_and_picks_the_true_k(workspace):
     directory, paths, _ = workspace
     plot = directory / "selection.png"
-    result = phasemodels("select", *paths, "--max-phases", 3, "--restarts", 1, "--plot", plot, cwd=directory)
+    # 30 iterations bound the time of the over-fitted K = 3, whose BIC is far behind either way.
+    result = phasemodels(
+        "select", *paths, "--max-phases", 3, "--restarts", 1, "--max-iter", 30, "--plot", plot, cwd=directory
+    )
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[0].split() == ["K", "log_likelihood", "num_parameters", "bic", "aic", "converged"]

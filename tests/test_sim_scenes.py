@@ -168,7 +168,8 @@ def test_backend_interface_time_limit_and_close():
     assert isinstance(run, Backend) and run.control_period == 0.01
     first = run.read()
     assert isinstance(first, RobotReading) and first.phase == 0 and first.time == 0.0
-    np.testing.assert_array_equal(first.position, Valley.default_start("right"))
+    # The reading carries the pose noise of the sensor model: within 5 standard deviations.
+    np.testing.assert_allclose(first.position, Valley.default_start("right"), rtol=0, atol=5 * run.sensor.position_noise)
     ticks = 0
     while run.tick():
         ticks += 1

@@ -147,7 +147,7 @@ class SimulatedBackend:
             state = self._sim.state
             self._reading = RobotReading(
                 time=self.time,
-                position=state.position[0].cpu().numpy().copy(),
+                position=self.sensor.measure_position(state.position[0].cpu().numpy(), self._rng),
                 orientation=state.orientation[0].cpu().numpy().copy(),
                 wrench=self.sensor.measure(exact, self._rng),
                 phase=int(self.scene.phase(contact.touching)[0]),

@@ -331,7 +331,7 @@ def simulate_demonstrations(
         length = int(math.floor((plan.durations.sum() + plan.hold) / config.sample_period + 1e-9)) + 1
         noise_rng = np.random.default_rng([seed, index, 1])
         wrench = config.sensor.measure(recording["wrench"][:length, index], noise_rng)
-        position = recording["position"][:length, index]
+        position = config.sensor.measure_position(recording["position"][:length, index], noise_rng)
         time = np.arange(length) * config.sample_period
         label = f"{task}-seed{seed}-{index:03d}" + (f"-{side}" if len(scene.sides) > 1 else "")
         if scene.rotational:

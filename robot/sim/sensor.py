@@ -1,4 +1,4 @@
-"""The force/torque sensor model: exact contact wrench plus bias, white noise and spikes."""
+"""The measurement model: the F/T sensor (bias, white noise, spikes) and the pose reading's noise."""
 
 from __future__ import annotations
 
@@ -21,6 +21,10 @@ class SensorModel:
         spike_probability: chance per sample and axis of a spike.
         spike_magnitude: spike amplitude in N (torque spikes are this times
             ``torque_noise / force_noise``, or a hundredth of it without noise), random sign.
+        position_noise: standard deviation in m of the white noise on the measured
+            tool position (the robot's forward kinematics from its joint encoders; a
+            few hundredths of a millimetre on an LWR4+). Without it a recorded path
+            is smoother than any real one.
     """
 
     force_noise: float = 0.1
@@ -28,9 +32,10 @@ class SensorModel:
     bias: tuple[float, float, float, float, float, float] = (0.0,) * 6
     spike_probability: float = 0.0
     spike_magnitude: float = 5.0
+    position_noise: float = 5e-5
 
     def __post_init__(self) -> None:
-        for name in ("force_noise", "torque_noise", "spike_magnitude"):
+        for name in ("force_noise", "torque_noise", "spike_magnitude", "position_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"sensor {name} must be non-negative, got {getattr(self, name)}")
         if not 0.0 <= self.spike_probability <= 1.0:
@@ -47,6 +52,13 @@ class SensorModel:
             and self.spike_probability == 0.0
             and not any(self.bias)
         )
+
+    def measure_position(self, position: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Readings ``(..., 3)`` of the exact tool positions ``(..., 3)``, drawing from ``rng``."""
+        position = np.asarray(position, dtype=np.float64)
+        if self.position_noise == 0.0:
+            return position.copy()
+        return position + self.position_noise * rng.standard_normal(position.shape)
 
     def measure(self, wrench: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Readings ``(..., 6)`` of the exact contact wrenches ``(..., 6)``, drawing from ``rng``."""
