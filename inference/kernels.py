@@ -4,7 +4,9 @@ The recursion runs in probability space with per-step normalisation, on inputs
 that were exponentiated after subtracting their per-step maxima, so nothing
 overflows. When a step's normaliser underflows to zero (a chain whose every path
 is less likely than 1e-308 relative to the step's best entries) the kernel marks
-the chain and the caller recomputes it in log space.
+the chain and the caller recomputes it in log space; the caller also sends chains
+with structural zeros in their transitions to log space (see
+``inference.messages._kernel_forward_backward``).
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ from pyro.infer.autoguide import AutoDelta, AutoGuide, AutoLowRankMultivariateNo
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from .messages import forward_backward
+from .messages import forward_backward, log_partition
 
 
 class PyroModel(Protocol):
@@ -129,7 +129,8 @@ def fit_svi(
     show = sys.stderr.isatty() if progress is None else progress
     elbo: list[float] = []
     started = time.perf_counter()
-    with tqdm(range(steps), disable=not show, desc=f"SVI ({guide if isinstance(guide, str) else 'guide'})", leave=False) as bar:
+    label = guide if isinstance(guide, str) else "guide"
+    with tqdm(range(steps), disable=not show, desc=f"SVI ({label})", leave=False) as bar:
         for _ in bar:
             elbo.append(-svi.step())
             if len(elbo) == 1:  # the first step builds the guide and the optimiser: not a typical step
@@ -142,17 +143,21 @@ def fit_svi(
     samples = _draw(fitted_guide, target, num_draws)
     params = {key: value.mean(0) for key, value in samples.items()}
     target.load(params)
-    log_likelihood = float(forward_backward(model.potentials(batch)).log_likelihood.sum())
+    with torch.no_grad():
+        log_likelihood = float(log_partition(model.potentials(batch)).sum())
     return SVIResult(elbo, log_likelihood, params, samples, fitted_guide, seconds_per_step)
 
 
-def posterior_predictive_segmentation(model: Any, data: Any, samples: Mapping[str, Tensor]) -> Tensor:
+def posterior_predictive_segmentation(
+    model: Any, data: Any, samples: Mapping[str, Tensor], method: str = "auto"
+) -> Tensor:
     """``(N, T, K)`` smoothed phase probabilities averaged over parameter draws.
 
     Each draw ``samples[key][s]`` (``state_dict`` keys, e.g.
     :attr:`SVIResult.posterior_samples`) is loaded into a copy of ``model``; the
     spread between draws shows how much the segmentation depends on parameter
     uncertainty. Phases must keep their labels across draws (true of one guide's draws).
+    ``method`` is the smoother of :func:`inference.forward_backward`.
     """
     sizes = {value.shape[0] for value in samples.values()}
     if len(sizes) != 1:
@@ -166,7 +171,7 @@ def posterior_predictive_segmentation(model: Any, data: Any, samples: Mapping[st
         for draw in range(num_draws):  # one exact smoother per parameter draw
             state.update({key: value[draw] for key, value in samples.items()})
             replica.load_state_dict(state)
-            gamma = forward_backward(replica.potentials(batch)).gamma
+            gamma = forward_backward(replica.potentials(batch), method=method).gamma
             total = gamma if total is None else total + gamma
     return total / num_draws
 

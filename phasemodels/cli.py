@@ -142,7 +142,10 @@ def segmentation_table(model, demo):
     gamma = inference.posterior(model, demo).gamma.detach().cpu().numpy()
     path = inference.viterbi(model, demo).cpu().numpy()
     online = inference.filtered(model, demo).filtered.detach().cpu().numpy().argmax(-1)
-    last = lambda values: np.concatenate([values, values[-1:]], 0)  # noqa: E731
+
+    def last(values):  # the last sample takes the last step's values
+        return np.concatenate([values, values[-1:]], 0)
+
     table = {"time": demo.time, "phase": last(path), "filtered_phase": last(online)}
     table.update({f"p_{k}": column for k, column in enumerate(last(gamma).T)})
     return pd.DataFrame(table)
@@ -173,7 +176,7 @@ def run_fit(args: argparse.Namespace) -> int:
     from phasemodels.selection import select_phases
 
     out = _check_output(args.out, args.force)
-    fit_svi = getattr(inference, "fit_svi", None)
+    fit_svi = _svi_fitter() if args.method == "svi" else None
     if args.method == "svi" and fit_svi is None:
         raise UsageError("--method svi: svi is not available yet")
     demos = _load_demos(args.demos, args)
@@ -189,18 +192,29 @@ def run_fit(args: argparse.Namespace) -> int:
         n_phases = args.phases
         model = InputDrivenARHMM(n_phases, args.transition_features)
         result = inference.fit_em(model, demos, restarts=args.restarts, seed=args.seed, **fit_options)
-    if args.method == "svi":
-        model = InputDrivenARHMM(n_phases, args.transition_features)
-        result = fit_svi(model, demos, seed=args.seed)
-        log_likelihood = float(inference.posterior(model, demos).log_likelihood.sum())
-        summary = {"log_likelihood": log_likelihood, "method": "svi", "seed": args.seed,
-                   "converged": bool(getattr(result, "converged", False))}
-    else:
-        summary = fit_summary(result, args.restarts, "em", seed=args.seed)
+    summary = fit_summary(result, args.restarts, "em", seed=args.seed)
+    if fit_svi is not None:  # SVI starts from the EM fit, as inference.fit_svi asks
+        svi = fit_svi(model, demos, seed=args.seed)
+        summary.update(method="svi", initialised_by="em", log_likelihood=float(svi.log_likelihood),
+                       log_likelihood_per_step=float(svi.log_likelihood) / summary["num_steps"], svi_steps=len(svi.elbo))
     summary["demonstrations"] = [demo.name for demo in demos]
     save_model(model, out, summary, overwrite=args.force)
     print(f"fitted {n_phases} phases: log-likelihood {summary['log_likelihood']:.6g}; saved {out}")
     return 0
+
+
+def _svi_fitter() -> Callable | None:
+    """``inference.fit_svi`` when it and the model's Pyro model exist, else ``None``."""
+    import inference
+    from phasemodels.model import InputDrivenARHMM
+
+    fit_svi = getattr(inference, "fit_svi", None)
+    if fit_svi is None:
+        try:
+            from inference.svi import fit_svi
+        except ImportError:
+            return None
+    return fit_svi if hasattr(InputDrivenARHMM, "pyro_model") else None
 
 
 # -- select -------------------------------------------------------------------------------
@@ -310,7 +324,7 @@ def _demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="replace earlier demo output in DIR")
 
 
-DEMO_PHASES, DEMO_DEMOS, DEMO_SAMPLES, DEMO_MAX_PHASES, DEMO_RESTARTS, DEMO_MAX_ITER = 3, 5, 2000, 5, 2, 100
+DEMO_PHASES, DEMO_DEMOS, DEMO_SAMPLES, DEMO_MAX_PHASES, DEMO_RESTARTS, DEMO_MAX_ITER = 3, 5, 1000, 5, 2, 10
 
 
 def run_demo(args: argparse.Namespace) -> int:

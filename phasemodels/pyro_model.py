@@ -36,6 +36,7 @@ step's transition logits, and the initial logits are uniform.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Mapping
@@ -164,7 +165,7 @@ class ARHMMPyroModel:
         if not self.bayesian or self.priors is None:
             pyro.factor("log_prior", em_log_prior(self.model, state))
         potentials = self.potentials(state)
-        log_initial, log_transition, log_likelihood = potentials.log_initial, potentials.log_transition, potentials.log_likelihood
+        log_initial, log_transition, log_likelihood = potentials[:3]
         num_chains, num_steps, num_states = log_likelihood.shape
         first = log_initial[:, None, None, :].expand(num_chains, 1, num_states, num_states)
         hmm = dist.DiscreteHMM(
@@ -183,7 +184,7 @@ class ARHMMPyroModel:
         formulation.
         """
         potentials = self.potentials(self.buffer_state())
-        log_initial, log_transition, log_likelihood = potentials.log_initial, potentials.log_transition, potentials.log_likelihood
+        log_initial, log_transition, log_likelihood = potentials[:3]
         num_chains, num_steps, _ = log_likelihood.shape
         chains = torch.arange(num_chains, device=log_likelihood.device)
         dummy = log_likelihood.new_zeros(num_chains)
@@ -204,9 +205,7 @@ class ARHMMPyroModel:
         log-likelihood 0 and uniform transitions, so they change neither the
         marginal likelihood nor the most likely path of the valid steps.
         """
-        potentials = torch.func.functional_call(
-            _Call(self.model, "potentials"), {f"model.{key}": value for key, value in state.items()}, (self.data,)
-        )
+        potentials = _call_with(self.model, "potentials", state, self.data)
         mask = potentials.mask
         zero = potentials.log_likelihood.new_zeros(())
         return HMMPotentials(
@@ -264,16 +263,17 @@ class ARHMMPyroModel:
     # -- sites <-> physical parameters ---------------------------------------------------
 
     def _parameter_sites(self) -> dict[str, Tensor]:
-        sites = {}
-        for name, value in self.initial_sites().items():
-            support = _support(name)
-            if not self.bayesian:
-                sites[name] = pyro.param(name, value, constraint=support)
-            elif self.priors is None:
-                sites[name] = pyro.sample(name, dist.ImproperUniform(support, (), value.shape))
-            else:
-                sites[name] = pyro.sample(name, self.priors[name])
-        return sites
+        if not self.bayesian:  # the initial values are computed only while the param store lacks them
+            return {
+                name: pyro.param(name, functools.partial(self._initial_site, name), _support(name, len(shape)))
+                for name, shape in self.site_shapes.items()
+            }
+        if self.priors is None:
+            return {
+                name: pyro.sample(name, dist.ImproperUniform(_support(name, len(shape)), (), shape))
+                for name, shape in self.site_shapes.items()
+            }
+        return {name: pyro.sample(name, prior) for name, prior in self.priors.items()}
 
     @property
     def state_keys(self) -> tuple[str, ...]:
@@ -301,6 +301,9 @@ class ARHMMPyroModel:
         """The model's current physical parameters, keyed like its ``state_dict``."""
         state = self.model.state_dict()
         return {key: state[key] for key in self.state_keys}
+
+    def _initial_site(self, name: str) -> Tensor:
+        return self.initial_sites()[name]
 
     def initial_sites(self) -> dict[str, Tensor]:
         """Site values equivalent to the model's current buffers (the initialisation of SVI).
@@ -359,12 +362,15 @@ class ARHMMPyroModel:
         load_state(self.model, state)
 
 
-def _support(name: str) -> constraints.Constraint:
+def _support(name: str, rank: int) -> constraints.Constraint:
+    """The support of a site of ``rank`` dimensions, all of them event dimensions."""
     if name.endswith("noise_scale"):
-        return constraints.positive
-    if name.endswith("noise_correlation"):
-        return constraints.corr_cholesky
-    return constraints.real
+        base = constraints.positive
+    elif name.endswith("noise_correlation"):
+        base = constraints.corr_cholesky
+    else:
+        base = constraints.real
+    return constraints.independent(base, rank - base.event_dim)
 
 
 def _covariance_sites(prefix: str, scale_tril: Tensor, unit: Tensor) -> dict[str, Tensor]:
@@ -398,7 +404,18 @@ def load_state(model: nn.Module, state: Mapping[str, Tensor]) -> None:
 
 def em_log_prior(model: nn.Module, state: Mapping[str, Tensor]) -> Tensor:
     """``model.log_prior()`` evaluated at the physical parameters ``state`` (differentiably)."""
-    return torch.func.functional_call(_Call(model, "log_prior"), {f"model.{key}": value for key, value in state.items()}, ())
+    return _call_with(model, "log_prior", state)
+
+
+def _call_with(model: nn.Module, method: str, state: Mapping[str, Tensor], *args):
+    """``model.<method>(*args)`` with the buffers in ``state`` swapped in, then restored.
+
+    A module reachable under two names (``dynamics`` is also ``emissions.0``) holds
+    one attribute: swapping it under one name swaps it for both. Weight tying is
+    off because torch's tying swaps such a buffer twice and fails to restore it.
+    """
+    swapped = {f"model.{key}": value for key, value in state.items()}
+    return torch.func.functional_call(_Call(model, method), swapped, args, tie_weights=False)
 
 
 class _Call(nn.Module):

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from .demonstration import Demonstration
+from .metrics import best_permutation_accuracy  # noqa: F401  (re-exported for the examples)
 from .model import InputDrivenARHMM
 
 FORCE_STEP = 5.0  # N between the force levels of consecutive phases
@@ -80,13 +81,3 @@ def sample_demonstrations(
     wrenches = [force_profile(num_samples, model.n_phases, rng) for _ in range(num_demos)]
     start = rng.normal(0, 0.05, size=(num_demos, 3))
     return model.sample(wrenches, start, generator=torch.Generator().manual_seed(seed))
-
-
-def best_permutation_accuracy(truth: np.ndarray, predicted: np.ndarray, n_phases: int) -> float:
-    """Frame accuracy after the label permutation that matches ``truth`` best (Hungarian)."""
-    from scipy.optimize import linear_sum_assignment
-
-    confusion = np.zeros((n_phases, n_phases))
-    np.add.at(confusion, (truth, predicted), 1)
-    rows, cols = linear_sum_assignment(-confusion)
-    return float(confusion[rows, cols].sum() / len(truth))

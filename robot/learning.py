@@ -21,8 +21,10 @@ angular velocity (increments of the rotation chart) with the measured torque.
 
 Choices the papers leave open, made here:
 
-* Velocities are forward differences ``(s_{t+1} - s_t) / dt``, paired with the wrench
-  at ``t`` (the sample that drives step ``t``, as in the model). A step belongs to
+* Velocities are differences over 6 samples centred on each step (60 ms at 100 Hz,
+  :func:`step_velocities`), paired with the wrench at ``t`` (the sample that drives
+  step ``t``, as in the model): encoder noise of 50 um on the pose is 7 mm/s per
+  axis in a forward difference at 100 Hz, 1.2 mm/s over the window. A step belongs to
   the phase the model (Viterbi) or the given labels assign to it.
 * *Moving* samples are those faster than ``max(min_speed, 0.1 x`` the phase's 90th
   percentile speed``)``; slower samples carry no direction and are left out of 1-2.
@@ -36,12 +38,16 @@ Choices the papers leave open, made here:
   demonstration weighs the same, however long. Candidates are a Fibonacci grid on
   the sphere (about 2.5 degrees apart), refined once around the winner (about
   0.5 degrees apart).
-* Among the directions with the best score (ties within 1e-9), ``v_d`` is the one
-  closest to the mean unit velocity of the moving samples. When all sectors agree,
+* Among the directions with the best score, ``v_d`` is the one closest to the mean
+  unit velocity of the moving samples. Scores within 5 % per demonstration of the
+  best count as tied (``TIE_FRACTION``): a few percent of the samples are bounces
+  and tremor whose velocity points anywhere, and demanding their sectors too would
+  let them pick the direction. When all sectors agree,
   this is the grazing edge ``v_a`` of the common sector: the setpoint then runs
   along the surface instead of into it, so the spring force does not grow without
   bound while the phase lasts.
-* A phase with fewer than ``MIN_MOVING`` moving samples is *static*: speed 0 (the
+* A phase with fewer than ``MIN_MOVING`` moving samples, or fewer than 10 % of its
+  samples moving, is *static*: speed 0 (the
   setpoint stays where the phase began), ``v_d`` the mean of ``-f_hat`` (recorded
   for information only).
 * PCA is of the uncentred second moments of the orthogonal velocity
@@ -53,6 +59,11 @@ Choices the papers leave open, made here:
   ``-2 log L_q + p_q log n`` with ``p_q = q`` variances plus ``q (2 d - q - 1) / 2``
   frame angles (``d`` = 2 dimensions orthogonal to ``v_d``, 3 when there is no
   direction) picks ``q``.
+* Preload (not in the papers): a phase's setpoint starts where the spring pushes
+  with the median of ``-f`` over the phase's samples, the force the demonstrator
+  kept up against the environment (its stiff part; see
+  :class:`robot.primitives.ImpedancePrimitive`). The grazing ``v_d`` alone carries
+  no normal load, and a tool that slides with none loses the surface.
 * Stiffness magnitudes ``k_s`` (N/m) and ``k_rot`` (N m/rad) are arguments: the
   papers give no values. A phase without rotation (median angular speed below
   ``min_angular_speed``) holds its orientation: angular speed 0.
@@ -79,13 +90,16 @@ __all__ = [
     "learn_primitives",
     "phase_order",
     "phase_samples",
+    "step_velocities",
     "sector_distance",
 ]
 
 MIN_MOVING = 5
+STATIC_FRACTION = 0.1
 COARSE_GRID = 6000
 FINE_GRID = 1500
-TIE = 1e-9
+# Directions scoring within this fraction (per demonstration) of the best count as tied.
+TIE_FRACTION = 0.05
 
 
 def fibonacci_sphere(count: int) -> np.ndarray:
@@ -176,7 +190,7 @@ def desired_direction(
     """
     speed = np.linalg.norm(velocity, axis=1)
     moving = _moving(speed, min_speed)
-    if moving.sum() < MIN_MOVING:
+    if moving.sum() < max(MIN_MOVING, STATIC_FRACTION * len(speed)):
         magnitude = np.linalg.norm(force, axis=1)
         touching = magnitude > contact_force
         push = -(force[touching] / magnitude[touching, None]).mean(0) if touching.any() else np.zeros(3)
@@ -195,7 +209,7 @@ def desired_direction(
 
     def best(candidates: np.ndarray) -> tuple[np.ndarray, float]:
         score = (sector_distance(candidates, start, end) <= tolerance).astype(np.float64) @ weight
-        tied = score >= score.max() - TIE
+        tied = score >= score.max() - TIE_FRACTION * len(counts)
         closeness = candidates[tied] @ mean_velocity
         return candidates[tied][int(np.argmax(closeness))], float(score.max())
 
@@ -237,13 +251,28 @@ def compliant_axes(motion: np.ndarray, direction: np.ndarray | None, stiff_std: 
     return vectors[:q], bic
 
 
+def step_velocities(demo: Demonstration, half_width: int = 3) -> np.ndarray:
+    """``(L - 1, m)`` velocity of every step ``t -> t + 1``, over a window of samples.
+
+    The difference ``(s_b - s_a) / (t_b - t_a)`` with ``a = t + 1 - half_width`` and
+    ``b = t + half_width`` (clipped to the demonstration) is centred on the step;
+    ``half_width = 1`` is the plain forward difference.
+    """
+    steps = demo.num_samples - 1
+    index = np.arange(steps)
+    first = np.clip(index + 1 - half_width, 0, steps)
+    last = np.clip(index + half_width, 0, steps)
+    return (demo.state[last] - demo.state[first]) / (demo.time[last] - demo.time[first])[:, None]
+
+
 def phase_samples(
-    demos: Sequence[Demonstration], labels: Sequence[np.ndarray]
+    demos: Sequence[Demonstration], labels: Sequence[np.ndarray], half_width: int = 3
 ) -> dict[str, np.ndarray]:
     """Per step of every demonstration: velocity, wrench, label and demonstration index.
 
-    Returns a dict with ``velocity (n, m)``, ``wrench (n, w)``, ``label (n,)`` and
-    ``demo (n,)`` over all steps of all demonstrations (``n = sum(L_i - 1)``).
+    Returns a dict with ``velocity (n, m)`` (:func:`step_velocities`), ``wrench (n, w)``,
+    ``label (n,)`` and ``demo (n,)`` over all steps of all demonstrations
+    (``n = sum(L_i - 1)``).
     """
     rows = []
     for index, (demo, label) in enumerate(zip(demos, labels)):
@@ -255,7 +284,7 @@ def phase_samples(
             )
         rows.append(
             {
-                "velocity": np.diff(demo.state, axis=0) / np.diff(demo.time)[:, None],
+                "velocity": step_velocities(demo, half_width),
                 "wrench": demo.wrench[:-1],
                 "label": label[:steps].astype(np.int64),
                 "demo": np.full(steps, index),
@@ -348,11 +377,16 @@ def learn_primitive(
             rotational_stiffness=rotational_stiffness,
             rotational_compliant_axes=rot_axes,
         )
+    # The demonstrator's median push against the environment in this phase: the tool
+    # feels -f from the environment, so the hand supplied +(-f) = the preload.
+    preload = -np.median(wrench[:, :3], axis=0) if len(wrench) else np.zeros(3)
+    info["preload"] = preload.tolist()
     return ImpedancePrimitive(
         direction=fit.direction,
         speed=speed,
         stiffness=stiffness,
         compliant_axes=axes,
+        preload=preload,
         rotational=rotational,
         phase=phase,
         info=info,
@@ -385,7 +419,8 @@ def learn_primitives(
         ``K`` primitives, ``primitives[k].phase == k``; a phase without samples gets a
         stiff, static primitive (``info["num_samples"] == 0``). ``info["order_time"]``
         holds the phase's order time of :func:`phase_order` (the sequencer's default
-        phase order; ``None`` for a phase that never appears).
+        phase order; ``None`` for a phase that never appears), ``info["duration"]`` the
+        median time (s) a demonstration spends in it (``None`` likewise).
     """
     if isinstance(demos, Demonstration):
         demos = [demos]
@@ -409,7 +444,9 @@ def learn_primitives(
     num_phases = model.n_phases if model is not None else int(samples["label"].max()) + 1
     if samples["label"].min() < 0 or samples["label"].max() >= num_phases:
         raise ValueError(f"labels must lie in 0..{num_phases - 1}")
-    _, order_times = phase_order([samples["label"][samples["demo"] == i] for i in range(len(demos))], num_phases)
+    per_demo = [samples["label"][samples["demo"] == i] for i in range(len(demos))]
+    _, order_times = phase_order(per_demo, num_phases)
+    period = float(np.median([demo.sample_period for demo in demos]))
     primitives = []
     for phase in range(num_phases):
         rows = samples["label"] == phase
@@ -427,4 +464,6 @@ def learn_primitives(
         )
         # JSON has no infinity: a phase that never appears has no order time.
         primitives[-1].info["order_time"] = order_times[phase] if math.isfinite(order_times[phase]) else None
+        durations = [period * int(np.sum(label == phase)) for label in per_demo if np.any(label == phase)]
+        primitives[-1].info["duration"] = float(np.median(durations)) if durations else None
     return primitives

@@ -6,6 +6,9 @@ A primitive is the control law of one phase,
     T = K_rot (beta* - beta),   beta*_t = beta*_{t-1} + w_d * w * dt   (rotational states)
 
 with ``K = k_s (I - sum_c c c^T)`` over the compliant axes ``c`` (stiffness 0 there).
+A phase's setpoint starts where its spring exerts the phase's ``preload`` (the
+contact force the demonstrator kept up, on the stiff axes): without it a phase
+that slides along a surface starts with no normal load and the tool drifts off.
 ``x`` is the tool position and ``beta`` the rotation-vector chart of the orientation
 relative to the model's orientation reference (:mod:`phasemodels.orientation`), so a
 state is ``(3,)`` or ``(6,)`` in the model's layout. The law is a pure function of
@@ -85,6 +88,9 @@ class ImpedancePrimitive:
         rotational_stiffness: ``k_rot`` in N m/rad on the non-compliant rotation axes.
         rotational_compliant_axes: ``(q, 3)`` rotation axes with stiffness 0.
         rotational: whether the state carries a rotation chart (``(6,)`` states).
+        preload: ``(3,)`` force in N the spring exerts when the phase begins: the
+            setpoint starts at ``x + K^+ preload`` (``K^+`` the pseudo-inverse, so only
+            the stiff part counts), not at ``x`` itself.
         phase: the model phase this primitive belongs to (``-1``: unknown).
         info: JSON-able facts about how it was learned (sample counts, BIC, ...).
     """
@@ -98,6 +104,7 @@ class ImpedancePrimitive:
     rotational_stiffness: float = 0.0
     rotational_compliant_axes: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     rotational: bool = False
+    preload: np.ndarray = field(default_factory=lambda: np.zeros(3))
     phase: int = -1
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -113,6 +120,9 @@ class ImpedancePrimitive:
                 raise ValueError(f"{name} must be a finite non-negative number, got {getattr(self, name)!r}")
             set_(name, value)
         set_("rotational", bool(self.rotational))
+        preload = np.asarray(self.preload, dtype=np.float64)
+        if preload.shape != (3,) or not np.all(np.isfinite(preload)):
+            raise ValueError(f"preload must be 3 finite numbers, got {self.preload!r}")
         set_("phase", int(self.phase))
         translational = compliant_stiffness(self.stiffness, self.compliant_axes)
         rotational = compliant_stiffness(self.rotational_stiffness, self.rotational_compliant_axes)
@@ -122,6 +132,10 @@ class ImpedancePrimitive:
         rate = np.concatenate([self.direction * self.speed, self.angular_direction * self.angular_speed])
         set_("_gain", gain)
         set_("_rate", rate if self.rotational else rate[:3])
+        start_offset = np.zeros(6)
+        start_offset[:3] = np.linalg.pinv(translational) @ preload
+        set_("preload", (translational @ start_offset[:3]) if self.stiffness > 0 else np.zeros(3))
+        set_("_start_offset", start_offset if self.rotational else start_offset[:3])
 
     @property
     def state_dim(self) -> int:
@@ -137,6 +151,10 @@ class ImpedancePrimitive:
     def velocity(self) -> np.ndarray:
         """``(m,)`` setpoint velocity ``[v_d v, w_d w]`` (``m`` = :attr:`state_dim`)."""
         return self._rate.copy()
+
+    def start(self, state: np.ndarray) -> np.ndarray:
+        """The setpoint ``(m,)`` with which the phase begins at ``state``: ``x + K^+ preload``."""
+        return np.asarray(state, dtype=np.float64) + self._start_offset
 
     def forward(self, state: np.ndarray, setpoint: np.ndarray) -> np.ndarray:
         """Commanded wrench ``(6,)`` for ``state`` and ``setpoint``, both ``(m,)``."""
@@ -159,6 +177,7 @@ class ImpedancePrimitive:
             "angular_speed": self.angular_speed,
             "rotational_stiffness": self.rotational_stiffness,
             "rotational_compliant_axes": self.rotational_compliant_axes.tolist(),
+            "preload": self.preload.tolist(),
             "info": dict(self.info),
         }
 
@@ -171,7 +190,7 @@ class ImpedancePrimitive:
             raise ValueError(f"impedance primitive: missing entries {missing}")
         known = {
             "direction", "speed", "stiffness", "compliant_axes", "angular_direction", "angular_speed",
-            "rotational_stiffness", "rotational_compliant_axes", "rotational", "phase", "info",
+            "rotational_stiffness", "rotational_compliant_axes", "rotational", "preload", "phase", "info",
         }
         unknown = sorted(set(values) - known)
         if unknown:
@@ -260,7 +279,7 @@ class PrimitiveExecutor:
         return self.primitives[self.active]._gain + self._gain_offset
 
     def switch(self, index: int, state: np.ndarray) -> None:
-        """Make primitive ``index`` active; its setpoint starts at the measured ``state`` ``(m,)``.
+        """Make primitive ``index`` active; its setpoint starts at ``primitive.start(state)``.
 
         The first call starts at once (setpoint = state, the primitive's gains). Later
         calls keep the commanded setpoint and gains continuous and let them decay
@@ -273,9 +292,9 @@ class PrimitiveExecutor:
             self._setpoint_offset = np.zeros(self.state_dim)
             self._gain_offset = np.zeros((6, 6))
         else:
-            self._setpoint_offset = self.setpoint - state
+            self._setpoint_offset = self.setpoint - self.primitives[index].start(state)
             self._gain_offset = self.gain - self.primitives[index]._gain
-        self._target_setpoint = state.copy()
+        self._target_setpoint = self.primitives[index].start(state)
         self.active = index
 
     def step(self, state: np.ndarray, dt: float) -> np.ndarray:

@@ -27,6 +27,10 @@ primitives). The predictive argmax ``j`` replaces the current phase ``c`` when
 After a switch (and at the start) the phase stays for ``dwell_ticks`` ticks before
 the rule looks again: a new primitive starts at rest, and a tool at rest in contact
 looks like the final, static phase to the filter until the primitive has it moving.
+A *static* phase (a primitive with zero speed: a pause of the demonstrator between
+two motions) gives way to the next phase in the order after ``static_timeout``
+times its median demonstrated duration (``info["duration"]``) at the latest: a
+held tool shows the filter nothing new, so it would never leave the pause.
 A run starts in the first phase of the order (a task starts at its beginning; if
 the robot starts further on, the forward rule gets there). The controller acts on the predictive
 probabilities, never on the filtered ones: the step about to happen has no
@@ -73,6 +77,8 @@ class PhaseDecider:
         order: the phases in their task order (a permutation of ``0..K-1``).
         confirm_ticks: ticks the argmax must stay later than the current phase.
         dwell_ticks: ticks a phase stays active after a switch before the rule looks again.
+        timeout_ticks: per phase, ticks after which it gives way to the next phase in
+            the order whatever the filter says (``None``: never).
         backward_confidence: probability an earlier phase needs to be switched back to.
         backward_ticks: ticks it must keep that probability.
     """
@@ -84,6 +90,7 @@ class PhaseDecider:
         backward_confidence: float = 0.99,
         backward_ticks: int = 20,
         dwell_ticks: int = 20,
+        timeout_ticks: Sequence[int | None] | None = None,
     ):
         order = [int(phase) for phase in order]
         if sorted(order) != list(range(len(order))):
@@ -97,6 +104,9 @@ class PhaseDecider:
         self.rank[order] = np.arange(len(order))
         self.confirm_ticks, self.backward_confidence, self.backward_ticks = confirm_ticks, backward_confidence, backward_ticks
         self.dwell_ticks = dwell_ticks
+        self.timeout_ticks = list(timeout_ticks) if timeout_ticks is not None else [None] * len(order)
+        if len(self.timeout_ticks) != len(order):
+            raise ValueError(f"timeout_ticks: got {len(self.timeout_ticks)} entries for {len(order)} phases")
         self._dwell = 0
         self.phase: int = order[0]
         self._candidate = -1
@@ -108,6 +118,11 @@ class PhaseDecider:
         rank = self.rank
         self._dwell += 1
         if self._dwell <= self.dwell_ticks:
+            return self.phase
+        limit = self.timeout_ticks[self.phase]
+        if limit is not None and self._dwell > limit and rank[self.phase] + 1 < len(self.order):
+            self.phase = self.order[rank[self.phase] + 1]
+            self._candidate, self._streak, self._dwell = -1, 0, 0
             return self.phase
         if rank[best] > rank[self.phase]:
             candidate = self.order[rank[self.phase] + 1]
@@ -215,6 +230,8 @@ class Sequencer:
         success_hold: seconds ``backend.success()`` must hold before the run ends.
         confirm_ticks, backward_confidence, backward_ticks, dwell_ticks: the decision
             rule (:class:`PhaseDecider`).
+        static_timeout: a static phase ends after this many times its demonstrated
+            duration (the control period is the backend's, 10 ms without one).
     """
 
     def __init__(
@@ -233,6 +250,7 @@ class Sequencer:
         backward_confidence: float = 0.99,
         backward_ticks: int = 20,
         dwell_ticks: int = 20,
+        static_timeout: float = 2.0,
     ):
         num_phases = model.num_states
         if len(primitives) != num_phases:
@@ -253,7 +271,11 @@ class Sequencer:
         self.limits = limits or SafetyLimits()
         self.wrench_dim = len(wrench_names)
         self.success_hold = float(success_hold)
-        self.decider = PhaseDecider(phase_order, confirm_ticks, backward_confidence, backward_ticks, dwell_ticks)
+        period = float(getattr(backend, "control_period", 0.01))
+        timeouts = [
+            _static_timeout_ticks(primitive, static_timeout, period) for primitive in self.primitives
+        ]
+        self.decider = PhaseDecider(phase_order, confirm_ticks, backward_confidence, backward_ticks, dwell_ticks, timeouts)
         self.executor = PrimitiveExecutor(self.primitives, switch_time_constant, max_lead)
         self.filter = inference.PhaseFilter(model)
         reference = orientation_reference if orientation_reference is not None else getattr(model, "orientation_reference", None)
@@ -274,7 +296,8 @@ class Sequencer:
         self.filter.reset()
         decider = self.decider
         self.decider = PhaseDecider(
-            decider.order, decider.confirm_ticks, decider.backward_confidence, decider.backward_ticks, decider.dwell_ticks
+            decider.order, decider.confirm_ticks, decider.backward_confidence, decider.backward_ticks,
+            decider.dwell_ticks, decider.timeout_ticks,
         )
         self.executor = PrimitiveExecutor(self.primitives, self.executor.time_constant, self.executor.max_lead)
         self._rows: dict[str, list] = {key: [] for key in _LOG_KEYS}
@@ -388,6 +411,14 @@ def default_phase_order(primitives: Sequence[ImpedancePrimitive]) -> list[int]:
         return (math.inf if value is None else float(value), index)
 
     return sorted(range(len(primitives)), key=key)
+
+
+def _static_timeout_ticks(primitive: ImpedancePrimitive, factor: float, period: float) -> int | None:
+    """Ticks after which a static primitive's phase gives way, or ``None`` for a moving one."""
+    duration = primitive.info.get("duration")
+    if primitive.speed > 0 or primitive.angular_speed > 0 or duration is None:
+        return None
+    return max(1, int(math.ceil(factor * duration / period)))
 
 
 def _reference_rotation(quaternion) -> Rotation:

@@ -88,9 +88,11 @@ class SimulatedBatch:
         state = self._sim.state
         position, orientation = state.position.cpu().numpy(), state.orientation.cpu().numpy()
         phase = self.scene.phase(contact.touching).cpu().numpy()
+        # Position noise first, then the wrench: the order SimulatedBackend.read draws in.
         return [
-            RobotReading(time=self.time, position=position[i].copy(), orientation=orientation[i].copy(),
-                         wrench=self.sensor.measure(exact[i], self._rngs[i]), phase=int(phase[i]))
+            RobotReading(time=self.time, position=self.sensor.measure_position(position[i], self._rngs[i]),
+                         orientation=orientation[i].copy(), wrench=self.sensor.measure(exact[i], self._rngs[i]),
+                         phase=int(phase[i]))
             for i in runs
         ]
 

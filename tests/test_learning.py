@@ -101,3 +101,17 @@ def test_learning_checks_its_input(valley):
         learn_primitives(None, demos, labels=[demos[0].phase[:5], demos[1].phase])
     with pytest.raises(ValueError, match="model or labels"):
         learn_primitives(None, demos)
+
+
+def test_hose_engaged_phase_twists_about_z_and_presses():
+    demos = simulate_demonstrations("hose", 2, 0)
+    free, engaged = learn_primitives(None, demos, labels=[demo.phase for demo in demos])
+    assert free.rotational and free.angular_speed == 0.0  # the approach does not turn
+    assert angle(free.direction, -Z) < 10.0
+    # Engaged: the tool stays on the coupler (static translation) and turns about +z at
+    # about the demonstrator's 95-100 degrees in 2 s (~0.8 rad/s; faster mid-turn).
+    assert engaged.speed == 0.0
+    assert angle(engaged.angular_direction, Z) < 3.0
+    assert 0.4 < engaged.angular_speed < 2.0
+    # It keeps pressing onto the coupler as the demonstrator did (press depth x hand stiffness ~ 8 N).
+    assert engaged.preload[2] < -3.0

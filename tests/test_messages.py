@@ -154,3 +154,22 @@ def test_long_chain_stays_finite():
     assert torch.isfinite(a.log_likelihood).all()
     assert abs(a.log_likelihood - b.log_likelihood).item() < 1e-8 * abs(a.log_likelihood).item()
     torch.testing.assert_close(a.gamma.sum(-1), torch.ones(1, steps, dtype=torch.float64))
+
+
+def test_kernel_is_exact_when_a_pruned_path_becomes_the_only_good_one():
+    # Left-to-right chain: the data first favour phase 1 by 800 nats per step, then
+    # make it 5000 nats per step worse. Probability space would have dropped phase 0
+    # (relative probability e^-800) and can never return to it; the answer must be exact.
+    steps = 10
+    log_likelihood = torch.zeros(1, steps, 2, dtype=torch.float64)
+    log_likelihood[0, :5, 0] = -800.0
+    log_likelihood[0, 5:, 1] = -5000.0
+    log_transition = torch.log(torch.tensor([[0.9, 0.1], [0.0, 1.0]], dtype=torch.float64)).expand(1, steps - 1, 2, 2)
+    potentials = HMMPotentials(
+        torch.log(torch.tensor([[0.5, 0.5]], dtype=torch.float64)), log_transition.clone(), log_likelihood,
+        torch.ones(1, steps, dtype=torch.bool),
+    )
+    brute_log_z, brute_gamma, _, _, _, _ = brute_force(potentials, 0)
+    posterior = forward_backward(potentials, method="kernel")
+    assert abs(posterior.log_likelihood[0] - brute_log_z) < 1e-9 * abs(brute_log_z)
+    torch.testing.assert_close(posterior.gamma[0], brute_gamma, atol=TOLERANCE, rtol=0)

@@ -32,13 +32,13 @@ REQUIRED_HITS = 4
 # K - 1 margin varies with how long each phase is visited, and its smallest value
 # over the seeds is still several times its seed-to-seed spread. A miss would
 # need an unusually short phase, which 1 seed in 5 is allowed to have.
-# Fits of K + 1 phases are stopped after a few EM iterations to keep this fast: a
+# Fits of K + 1 phases are stopped after two EM iterations to keep this fast: a
 # fully converged K + 1 fit gains about 20 nats over K (measured with 300
 # iterations on 3 x 1000 samples of K = 3), a tenth of the 200 nats it would need
 # to beat BIC's penalty, so stopping early cannot change the choice. K - 1 and K
 # are fitted to convergence (a stopped K - 1 fit would favour the true K unfairly).
 # Phase counts below K - 1 are not tried: they lose by thousands more (measured).
-FIT_OPTIONS = {"max_iter": 5}
+FIT_OPTIONS = {"max_iter": 2}
 CONVERGED_OPTIONS = {"max_iter": 100}
 
 

@@ -1,0 +1,91 @@
+"""Wall time of one control tick of the sequencer, without the physics (target: median < 100 us, p99 < 1 ms).
+
+A tick is what :meth:`robot.Sequencer.control` does with one reading: the phase
+filter's update (:class:`inference.PhaseFilter` through the model's torch methods),
+the phase decision, the safety check and the impedance primitive's command. The
+readings replay a simulated valley demonstration, so the filter sees realistic data.
+Torch runs single-threaded, as in :meth:`robot.Sequencer.run`.
+
+Prints JSON: per K (3 and 10), the median and 99th percentile of the whole tick and
+of the filter update alone, in microseconds.
+
+    python benchmarks/filter.py [--ticks 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+
+import numpy as np
+import torch
+
+import inference
+import phasemodels as pm
+import robot
+from robot.backend import RobotReading
+from robot.sim import simulate_demonstrations
+
+MODEL_OPTIONS = {"wrench_observation": True, "mirror": "x", "ordered": True}
+
+
+def readings(demo, ticks: int) -> list[RobotReading]:
+    """``ticks`` readings replaying ``demo`` forwards and backwards."""
+    rows = np.r_[np.arange(demo.num_samples), np.arange(demo.num_samples)[::-1]]
+    rows = np.resize(rows, ticks)
+    identity = np.array([0.0, 0.0, 0.0, 1.0])
+    return [
+        RobotReading(time=0.01 * (i + 1), position=demo.state[row], orientation=identity, wrench=np.r_[demo.wrench[row], np.zeros(3)])
+        for i, row in enumerate(rows)
+    ]
+
+
+def time_ticks(model, primitives, samples: list[RobotReading]) -> dict[str, float]:
+    """Median and p99 (us) of the full tick and of the filter update alone."""
+    limits = robot.SafetyLimits(max_force=1e9, max_peak_force=1e9, max_speed=1e9, max_time=1e9)
+    sequencer = robot.Sequencer(model, primitives, None, limits)
+    ticks = []
+    for reading in samples:
+        begin = time.perf_counter()
+        sequencer.control(reading, 0.01)
+        ticks.append(time.perf_counter() - begin)
+    phase_filter = inference.PhaseFilter(model)
+    updates = []
+    for reading in samples:
+        begin = time.perf_counter()
+        phase_filter.update(reading.position, reading.wrench[:3])
+        updates.append(time.perf_counter() - begin)
+    ticks, updates = np.array(ticks[10:]) * 1e6, np.array(updates[10:]) * 1e6
+    return {
+        "tick_median_us": float(np.median(ticks)),
+        "tick_p99_us": float(np.percentile(ticks, 99)),
+        "filter_median_us": float(np.median(updates)),
+        "filter_p99_us": float(np.percentile(updates, 99)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=2000, help="ticks per measurement")
+    arguments = parser.parse_args()
+    demos = simulate_demonstrations("valley", 2, 0)
+    results = {"model_options": MODEL_OPTIONS, "ticks": arguments.ticks}
+    for num_phases in (3, 10):
+        model = pm.InputDrivenARHMM(num_phases, **MODEL_OPTIONS)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", inference.ConvergenceWarning)
+            inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20)
+        primitives = robot.learn_primitives(model, demos)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            results[f"K={num_phases}"] = time_ticks(model, primitives, readings(demos[0], arguments.ticks))
+        finally:
+            torch.set_num_threads(threads)
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

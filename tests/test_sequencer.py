@@ -1,0 +1,160 @@
+"""The sequencer: phase decision rule, safety stops, run logs, batch = single runs, the CLI."""
+
+import argparse
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import inference
+import phasemodels as pm
+import robot
+from phasemodels.io import load_demonstration
+from phasemodels.modelfile import save_model
+from robot.commands import add_reproduce_arguments, attach_primitives, run_reproduce
+from robot.sequencer import PhaseDecider
+from robot.sim import ValleyScene, simulate_demonstrations
+from robot.simulated_batch import SimulatedBatch, run_batch
+
+OPTIONS = dict(wrench_observation=True, mirror="x", ordered=True)
+
+
+@pytest.fixture(scope="module")
+def valley_model():
+    demos = simulate_demonstrations("valley", 2, 0)
+    model = pm.InputDrivenARHMM(3, **OPTIONS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", inference.ConvergenceWarning)
+        inference.fit_em(model, demos, restarts=1, seed=0, max_iter=40)
+    return demos, model, robot.learn_primitives(model, demos)
+
+
+def test_import_exposes_the_api_and_the_simulator_lazily():
+    assert callable(robot.learn_primitives) and robot.SafetyLimits().max_force > 0
+    assert robot.sim.Valley is not None
+
+
+# -- the decision rule ----------------------------------------------------------------
+
+
+def one_hot(k, size=3, p=1.0):
+    probabilities = np.full(size, (1 - p) / (size - 1))
+    probabilities[k] = p
+    return probabilities
+
+
+def test_forward_needs_confirmation_and_moves_one_phase_at_a_time():
+    decider = PhaseDecider([0, 1, 2], confirm_ticks=3, dwell_ticks=0)
+    assert decider.phase == 0
+    decisions = [decider.decide(one_hot(2)) for _ in range(7)]
+    # Three ticks of a later argmax advance to the *next* phase, three more to the one after.
+    assert decisions == [0, 0, 1, 1, 1, 2, 2]
+
+
+def test_backward_needs_high_confidence_for_long():
+    decider = PhaseDecider([2, 0, 1], confirm_ticks=1, backward_ticks=5, dwell_ticks=0)
+    decider.decide(one_hot(0))
+    assert decider.phase == 0
+    assert all(decider.decide(one_hot(2, p=0.9)) == 0 for _ in range(50))  # 0.9 < 0.99: stays
+    assert [decider.decide(one_hot(2, p=0.995)) for _ in range(5)] == [0, 0, 0, 0, 2]
+
+
+def test_dwell_and_static_timeout():
+    decider = PhaseDecider([0, 1, 2], confirm_ticks=1, dwell_ticks=4, timeout_ticks=[None, 10, None])
+    assert [decider.decide(one_hot(1)) for _ in range(6)] == [0, 0, 0, 0, 1, 1]
+    # Phase 1 times out after 10 ticks although the filter keeps saying 1.
+    assert [decider.decide(one_hot(1)) for _ in range(10)] == [1] * 9 + [2]
+
+
+def test_bad_phase_order_raises():
+    with pytest.raises(ValueError, match="permutation"):
+        PhaseDecider([0, 0, 1])
+
+
+# -- runs ---------------------------------------------------------------------------------
+
+
+def test_batched_runs_equal_single_backend_runs(valley_model):
+    _, model, primitives = valley_model
+    scene = ValleyScene()
+    starts = np.array([scene.default_start("left") + [0.01, -0.01, 0.0], scene.default_start("right")])
+    limits = robot.SafetyLimits(max_time=1.5)
+    batch = run_batch([robot.Sequencer(model, primitives, None, limits) for _ in starts], SimulatedBatch(scene, starts, [3, 4]))
+    for start, seed, batched in zip(starts, [3, 4], batch):
+        single = robot.Sequencer(model, primitives, robot.sim.Valley(start, seed=seed), limits).run()
+        # The simulator is batch-invariant and every run draws its own noise: bit for bit.
+        for name in ("time", "position", "wrench", "commanded", "phase", "probabilities", "true_phase"):
+            np.testing.assert_array_equal(getattr(batched, name), getattr(single, name), err_msg=name)
+        assert batched.stop_reason == single.stop_reason
+
+
+@pytest.mark.parametrize(
+    "limits, reason",
+    [
+        (robot.SafetyLimits(max_time=0.3), "time limit"),
+        (robot.SafetyLimits(max_force=2.0), "force limit"),
+        (robot.SafetyLimits.around(ValleyScene().default_start("left"), 0.01), "workspace limit"),
+    ],
+    ids=["time", "force", "workspace"],
+)
+def test_limits_stop_the_run_with_zero_wrench(valley_model, limits, reason):
+    _, model, primitives = valley_model
+    backend = robot.sim.Valley(side="left", seed=1)
+    log = robot.Sequencer(model, primitives, backend, limits).run()
+    assert log.stop_reason.startswith(reason)
+    np.testing.assert_array_equal(log.commanded[-1], np.zeros(6))
+    np.testing.assert_array_equal(backend._command.numpy()[0], np.zeros(6))  # what the robot holds now
+    assert log.success is False
+
+
+def test_run_log_has_the_demonstration_columns_and_reads_back(valley_model, tmp_path):
+    _, model, primitives = valley_model
+    log = robot.Sequencer(model, primitives, robot.sim.Valley(side="right"), robot.SafetyLimits(max_time=0.5)).run()
+    frame = log.to_dataframe()
+    expected = ["time", "x", "y", "z", "fx", "fy", "fz", "phase"] + [f"commanded_{c}" for c in ("fx", "fy", "fz", "tx", "ty", "tz")]
+    assert list(frame.columns[: len(expected)]) == expected
+    path = log.save(tmp_path / "run.csv")
+    np.testing.assert_array_equal(pd.read_csv(path)["commanded_fz"].to_numpy(), log.commanded[:, 2])
+    demo = load_demonstration(path)  # a run log is a valid demonstration file
+    np.testing.assert_array_equal(demo.state, log.position)
+    with pytest.raises(FileExistsError):
+        log.save(path)
+
+
+def test_sequencer_checks_its_primitives(valley_model):
+    _, model, primitives = valley_model
+    with pytest.raises(ValueError, match="primitives"):
+        robot.Sequencer(model, primitives[:2], None)
+
+
+# -- the command line ---------------------------------------------------------------------
+
+
+def reproduce_args(*argv):
+    parser = argparse.ArgumentParser()
+    add_reproduce_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_reproduce_command_writes_a_run_log(valley_model, tmp_path, capsys):
+    demos, model, _ = valley_model
+    model_path = save_model(model, tmp_path / "model.safetensors", extras=attach_primitives(model, demos))
+    out = tmp_path / "run.csv"
+    status = run_reproduce(reproduce_args(str(model_path), "--task", "valley", "--side", "left", "--max-time", "0.4", "--out", str(out)))
+    assert status == 1  # the time limit ended it before the goal
+    # Ticks at 0.01 .. 0.42 s: 0.41 s after the first tick is the first past the 0.4 s limit.
+    assert len(pd.read_csv(out)) == 42 and "time limit" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("problem", ["missing", "no primitives", "wrong task"])
+def test_reproduce_command_rejects_bad_input(valley_model, tmp_path, capsys, problem):
+    demos, model, _ = valley_model
+    path = tmp_path / "model.safetensors"
+    if problem != "missing":
+        save_model(model, path, extras=None if problem == "no primitives" else attach_primitives(model, demos))
+    task = "hose" if problem == "wrong task" else "valley"
+    status = run_reproduce(reproduce_args(str(path), "--task", task, "--out", str(tmp_path / "run.csv")))
+    error = capsys.readouterr().err
+    assert status == 2 and error.count("\n") == 1 and error.startswith("phasemodels reproduce: error:")
+    assert not (tmp_path / "run.csv").exists()
