@@ -1,13 +1,14 @@
 """Wall time of one control tick of the sequencer, without the physics (target: median < 100 us, p99 < 1 ms).
 
 A tick is what :meth:`robot.Sequencer.control` does with one reading: the phase
-filter's update (:class:`inference.PhaseFilter` through the model's torch methods),
+filter's update,
 the phase decision, the safety check and the impedance primitive's command. The
 readings replay a simulated valley demonstration, so the filter sees realistic data.
 Torch runs single-threaded, as in :meth:`robot.Sequencer.run`.
 
-Prints JSON: per K (3 and 10), the median and 99th percentile of the whole tick and
-of the filter update alone, in microseconds.
+Prints JSON: per K (3 and 10), the median and 99th percentile in microseconds of
+the whole tick (with the numpy :class:`robot.fast_filter.FastPhaseFilter`, the
+sequencer's default, and with the torch filter) and of each filter's update alone.
 
     python benchmarks/filter.py [--ticks 2000]
 """
@@ -26,6 +27,7 @@ import inference
 import phasemodels as pm
 import robot
 from robot.backend import RobotReading
+from robot.fast_filter import FastPhaseFilter
 from robot.sim import simulate_demonstrations
 
 MODEL_OPTIONS = {"wrench_observation": True, "mirror": "x", "ordered": True}
@@ -42,28 +44,31 @@ def readings(demo, ticks: int) -> list[RobotReading]:
     ]
 
 
-def time_ticks(model, primitives, samples: list[RobotReading]) -> dict[str, float]:
-    """Median and p99 (us) of the full tick and of the filter update alone."""
+def _statistics(seconds: list[float]) -> dict[str, float]:
+    micro = np.array(seconds[10:]) * 1e6  # the first ticks warm caches up
+    return {"median_us": float(np.median(micro)), "p99_us": float(np.percentile(micro, 99))}
+
+
+def time_ticks(model, primitives, samples: list[RobotReading]) -> dict[str, dict[str, float]]:
+    """Median and p99 (us) of the full tick (fast and torch filter) and of each filter alone."""
     limits = robot.SafetyLimits(max_force=1e9, max_peak_force=1e9, max_speed=1e9, max_time=1e9)
-    sequencer = robot.Sequencer(model, primitives, None, limits)
-    ticks = []
-    for reading in samples:
-        begin = time.perf_counter()
-        sequencer.control(reading, 0.01)
-        ticks.append(time.perf_counter() - begin)
-    phase_filter = inference.PhaseFilter(model)
-    updates = []
-    for reading in samples:
-        begin = time.perf_counter()
-        phase_filter.update(reading.position, reading.wrench[:3])
-        updates.append(time.perf_counter() - begin)
-    ticks, updates = np.array(ticks[10:]) * 1e6, np.array(updates[10:]) * 1e6
-    return {
-        "tick_median_us": float(np.median(ticks)),
-        "tick_p99_us": float(np.percentile(ticks, 99)),
-        "filter_median_us": float(np.median(updates)),
-        "filter_p99_us": float(np.percentile(updates, 99)),
-    }
+    results = {}
+    for label, fast in (("tick", True), ("tick_with_torch_filter", False)):
+        sequencer = robot.Sequencer(model, primitives, None, limits, fast_filter=fast)
+        ticks = []
+        for reading in samples:
+            begin = time.perf_counter()
+            sequencer.control(reading, 0.01)
+            ticks.append(time.perf_counter() - begin)
+        results[label] = _statistics(ticks)
+    for label, phase_filter in (("fast_filter_update", FastPhaseFilter(model)), ("torch_filter_update", inference.PhaseFilter(model))):
+        updates = []
+        for reading in samples:
+            begin = time.perf_counter()
+            phase_filter.update(reading.position, reading.wrench[:3])
+            updates.append(time.perf_counter() - begin)
+        results[label] = _statistics(updates)
+    return results
 
 
 def main() -> None:

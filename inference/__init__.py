@@ -45,3 +45,12 @@ __all__ = [
     "viterbi",
     "weighted_linear_regression",
 ]
+
+
+def __getattr__(name: str):
+    """Variational inference imports Pyro, so it loads only when first asked for."""
+    if name in ("fit_svi", "SVIResult", "posterior_predictive_segmentation"):
+        from . import svi
+
+        return getattr(svi, name)
+    raise AttributeError(f"module 'inference' has no attribute {name!r}")

@@ -15,7 +15,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(parallel=True, cache=True, fastmath=False)
+@numba.njit(cache=True)
 def scaled_forward_backward(initial, transition, likelihood, lengths, gamma, xi, log_scale):
     """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` and ``log_scale (N,)`` in place.
 
@@ -24,7 +24,7 @@ def scaled_forward_backward(initial, transition, likelihood, lengths, gamma, xi,
     normalisers, or NaN when chain ``n`` underflowed.
     """
     num_chains, _, num_states = likelihood.shape
-    for n in numba.prange(num_chains):
+    for n in range(num_chains):
         length = lengths[n]
         alpha = np.empty((length, num_states))
         norms = np.empty(length)

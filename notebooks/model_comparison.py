@@ -48,7 +48,7 @@ from robot.sim import make_scene, simulate_demonstrations
 
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
 TASKS = ("valley", "corner", "hose")
-MAX_PHASES = 6 if FULL else 4
+MAX_PHASES = 6 if FULL else 3
 RESTARTS = 3 if FULL else 1
 SPEED = 1.0 if FULL else 2.0  # the demonstrator's speed factor: 2 halves every demonstration
 SVI_STEPS = 1000 if FULL else 100

@@ -115,7 +115,6 @@ class InputDrivenARHMM(nn.Module):
         self.wrench_observation, self.mirror, self.ordered, self.init = wrench_observation, mirror, ordered, init
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
-        self.dynamics: LinearGaussianDynamics | None = None
         self.transitions: SoftmaxTransitions | None = None
         self.emissions = nn.ModuleList()
 
@@ -129,7 +128,12 @@ class InputDrivenARHMM(nn.Module):
     @property
     def is_built(self) -> bool:
         """Whether the dimensions are known (after the first data or :meth:`build`)."""
-        return self.dynamics is not None
+        return len(self.emissions) > 0
+
+    @property
+    def dynamics(self) -> LinearGaussianDynamics:
+        """The AR dynamics component (always the first emission component)."""
+        return self.emissions[0]
 
     def build(self, state_names: Sequence[str], wrench_names: Sequence[str], feature_dim: int | None = None) -> "InputDrivenARHMM":
         """Allocate parameters for a state and wrench layout (done automatically on first data)."""
@@ -138,8 +142,7 @@ class InputDrivenARHMM(nn.Module):
         if feature_dim is None:
             probe = self.features(torch.zeros(1, 2, m, dtype=self.dtype), torch.zeros(1, 2, w, dtype=self.dtype), torch.zeros(1, m, dtype=self.dtype))
             feature_dim = probe.shape[-1]
-        self.dynamics = LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)
-        self.emissions = nn.ModuleList([self.dynamics])
+        self.emissions = nn.ModuleList([LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)])
         if self.wrench_observation:
             self.emissions.append(WrenchObservation(self.n_phases, w, self.covariance_floor, self.dtype))
         self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
@@ -274,6 +277,18 @@ class InputDrivenARHMM(nn.Module):
     def fit(self, demos: Sequence[Demonstration], **options) -> inference.EMResult:
         """Fit by EM (:func:`inference.fit_em`) and return its result."""
         return inference.fit_em(self, demos, **options)
+
+    def pyro_model(self, data, bayesian: bool = False, priors=None):
+        """The Pyro model of this model on ``data``, phases marginalised exactly (:mod:`phasemodels.pyro_model`)."""
+        from .pyro_model import ARHMMPyroModel
+
+        return ARHMMPyroModel(self, self.prepare(data), bayesian=bayesian, priors=priors)
+
+    def load_pyro_params(self, state: dict) -> None:
+        """Load physical parameters (``state_dict`` keys) from SVI or MCMC draws."""
+        from .pyro_model import load_state
+
+        load_state(self, state)
 
     def num_free_parameters(self, count: str = "model") -> int:
         """Free parameters for BIC/AIC.

@@ -26,7 +26,7 @@ site                 shape          meaning
 ==================== ============== =====================================================
 
 Physical values come back keyed like ``InputDrivenARHMM.state_dict()``
-(``"dynamics.transition_matrix"``, ...), so that they can be loaded into the model
+(``"emissions.0.transition_matrix"``, ...), so that they can be loaded into the model
 and everything downstream (posteriors, model files) works after SVI.
 
 DiscreteHMM's ``initial_logits`` is the phase *before* the first observed step;
@@ -279,9 +279,9 @@ class ARHMMPyroModel:
     def state_keys(self) -> tuple[str, ...]:
         """The ``state_dict`` keys the sites determine."""
         keys = (
-            "dynamics.transition_matrix",
-            "dynamics.input_matrix",
-            "dynamics.scale_tril",
+            "emissions.0.transition_matrix",
+            "emissions.0.input_matrix",
+            "emissions.0.scale_tril",
             "transitions.initial_weights",
             "transitions.transition_weights",
         )
@@ -346,9 +346,9 @@ class ARHMMPyroModel:
         initial = sites["initial_weights"] / scales.feature_scale
         transition = sites["transition_weights"] / scales.feature_scale
         state = {
-            "dynamics.transition_matrix": eye + physical[..., :m],
-            "dynamics.input_matrix": torch.cat([physical[..., m:], offset[..., None]], -1),
-            "dynamics.scale_tril": _scale_tril("noise", sites, scales.increment_scale),
+            "emissions.0.transition_matrix": eye + physical[..., :m],
+            "emissions.0.input_matrix": torch.cat([physical[..., m:], offset[..., None]], -1),
+            "emissions.0.scale_tril": _scale_tril("noise", sites, scales.increment_scale),
             "transitions.initial_weights": torch.cat([torch.zeros_like(initial[:1]), initial], 0),
             "transitions.transition_weights": _insert_diagonal_zeros(transition),
         }

@@ -10,6 +10,7 @@ import importlib
 from typing import Any
 
 from robot.backend import Backend, RobotReading
+from robot.fast_filter import FastPhaseFilter
 from robot.learning import learn_primitive, learn_primitives, phase_order
 from robot.primitives import (
     ImpedancePrimitive,
@@ -20,9 +21,11 @@ from robot.primitives import (
 )
 from robot.safety import SafetyLimits
 from robot.sequencer import PhaseDecider, RunLog, Sequencer
+from robot.simulated_batch import SimulatedBatch, run_batch
 
 __all__ = [
     "Backend",
+    "FastPhaseFilter",
     "ImpedancePrimitive",
     "PhaseDecider",
     "PrimitiveExecutor",
@@ -30,6 +33,7 @@ __all__ = [
     "RunLog",
     "SafetyLimits",
     "Sequencer",
+    "SimulatedBatch",
     "compliant_stiffness",
     "fri",
     "learn_primitive",
@@ -37,6 +41,7 @@ __all__ = [
     "phase_order",
     "primitives_from_dict",
     "primitives_to_dict",
+    "run_batch",
     "sim",
 ]
 

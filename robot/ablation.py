@@ -52,6 +52,7 @@ __all__ = [
     "METRICS",
     "MODELS",
     "START_SPREAD",
+    "ablation_demonstrations",
     "ablation_job",
     "add_ablate_arguments",
     "plot_ablation",
@@ -114,7 +115,7 @@ def ablation_job(
     if num_test < 1:
         raise ValueError(f"num_test must be at least 1, got {num_test}")
     scene = make_scene(task)
-    demos = _demonstrations(task, seed, NUM_TRAINING + num_test, speed)
+    demos = ablation_demonstrations(task, seed, NUM_TRAINING + num_test, speed)
     train, test = list(demos[:NUM_TRAINING]), list(demos[NUM_TRAINING:])
     options = {"wrench_observation": True, "ordered": True, "mirror": "x" if task == "valley" else None}
     fitted = InputDrivenARHMM(scene.num_phases, features, **(options if model == "identifiable" else {}))
@@ -143,8 +144,9 @@ def ablation_job(
 
 
 @functools.lru_cache(maxsize=4)
-def _demonstrations(task: str, seed: int, num_demos: int, speed: float) -> tuple:
-    """Demonstrations of ``task`` (cached: the jobs of one seed share them within a process)."""
+def ablation_demonstrations(task: str, seed: int, num_demos: int, speed: float = 1.0) -> tuple:
+    """The demonstrations of one seed: training (indices 0, 1), then test (cached: the jobs of
+    one seed share them within a process). Starts jitter by ``START_SPREAD[task]``."""
     from robot.sim import simulate_demonstrations
 
     return tuple(simulate_demonstrations(task, num_demos, seed, start_spread=START_SPREAD[task], speed=speed))

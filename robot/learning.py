@@ -77,6 +77,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+import inference
 from phasemodels.demonstration import Demonstration
 
 from robot.primitives import ImpedancePrimitive
@@ -341,7 +342,10 @@ def learn_primitive(
     fit = desired_direction(
         velocity[:, :3], wrench[:, :3], demo_index, tolerance=tolerance, min_speed=min_speed, contact_force=contact_force
     )
-    speed = 0.0 if fit.static else max(float(np.median(velocity[_moving(np.linalg.norm(velocity[:, :3], axis=1), min_speed), :3] @ fit.direction)), 0.0)
+    speed = 0.0
+    if not fit.static:
+        moving = _moving(np.linalg.norm(velocity[:, :3], axis=1), min_speed)
+        speed = max(float(np.median(velocity[moving, :3] @ fit.direction)), 0.0)
     axes, bic = compliant_axes(velocity[:, :3], fit.direction, max(stiff_fraction * speed, min_speed))
     info: dict[str, Any] = {
         "num_samples": int(len(velocity)),
@@ -430,8 +434,6 @@ def learn_primitives(
     if labels is None:
         if model is None:
             raise ValueError("learn_primitives needs a model or labels")
-        import inference
-
         paths = inference.viterbi(model, demos).cpu().numpy()
         labels = [path[: demo.num_samples - 1] for path, demo in zip(paths, demos)]
     elif len(labels) != len(demos):

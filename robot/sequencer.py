@@ -57,6 +57,7 @@ from scipy.spatial.transform import Rotation
 import inference
 
 from robot.backend import Backend, RobotReading
+from robot.fast_filter import FastPhaseFilter
 from robot.primitives import ImpedancePrimitive, PrimitiveExecutor
 from robot.safety import SafetyLimits
 
@@ -232,6 +233,9 @@ class Sequencer:
             rule (:class:`PhaseDecider`).
         static_timeout: a static phase ends after this many times its demonstrated
             duration (the control period is the backend's, 10 ms without one).
+        fast_filter: use :class:`robot.fast_filter.FastPhaseFilter` (the same numbers
+            as :class:`inference.PhaseFilter`, tested to 1e-10, several times faster)
+            when the model is one it knows; otherwise, or when false, the torch filter.
     """
 
     def __init__(
@@ -251,6 +255,7 @@ class Sequencer:
         backward_ticks: int = 20,
         dwell_ticks: int = 20,
         static_timeout: float = 2.0,
+        fast_filter: bool = True,
     ):
         num_phases = model.num_states
         if len(primitives) != num_phases:
@@ -277,7 +282,7 @@ class Sequencer:
         ]
         self.decider = PhaseDecider(phase_order, confirm_ticks, backward_confidence, backward_ticks, dwell_ticks, timeouts)
         self.executor = PrimitiveExecutor(self.primitives, switch_time_constant, max_lead)
-        self.filter = inference.PhaseFilter(model)
+        self.filter = _phase_filter(model, fast_filter)
         reference = orientation_reference if orientation_reference is not None else getattr(model, "orientation_reference", None)
         self._given_reference = None if reference is None else _reference_rotation(reference)
         self.reset()
@@ -317,7 +322,9 @@ class Sequencer:
         start_time = self._start_time = reading.time if self._start_time is None else self._start_time
         state = self.model_state(reading)
         wrench = np.asarray(reading.wrench, dtype=np.float64)
-        probabilities = self.filter.update(state, wrench[: self.wrench_dim]).detach().cpu().numpy()
+        probabilities = self.filter.update(state, wrench[: self.wrench_dim])
+        if torch.is_tensor(probabilities):
+            probabilities = probabilities.detach().cpu().numpy()
         phase = self.decider.decide(probabilities)
         if phase != self.executor.active:
             self.executor.switch(phase, state)
@@ -411,6 +418,16 @@ def default_phase_order(primitives: Sequence[ImpedancePrimitive]) -> list[int]:
         return (math.inf if value is None else float(value), index)
 
     return sorted(range(len(primitives)), key=key)
+
+
+def _phase_filter(model, fast: bool):
+    """The fast numpy filter when asked for and the model is one it knows, else the torch one."""
+    if fast:
+        try:
+            return FastPhaseFilter(model)
+        except (ValueError, AttributeError, ImportError):
+            pass
+    return inference.PhaseFilter(model)
 
 
 def _static_timeout_ticks(primitive: ImpedancePrimitive, factor: float, period: float) -> int | None:

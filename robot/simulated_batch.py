@@ -13,7 +13,6 @@ same ``start`` and ``seed`` would, and :func:`run_batch` gives the same
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np

@@ -101,14 +101,14 @@ def test_model_m_step_maximises_the_expected_complete_data_objective():
     model.m_step(data, posterior)
     best = complete_data_objective(model, data, posterior)
     generator = torch.Generator().manual_seed(4)
-    names = ["dynamics.transition_matrix", "dynamics.input_matrix", "dynamics.scale_tril",
+    names = ["emissions.0.transition_matrix", "emissions.0.input_matrix", "emissions.0.scale_tril",
              "transitions.initial_weights", "transitions.transition_weights"]
     state = {name: value.clone() for name, value in model.state_dict().items()}
     for name in names:
         for trial in range(5):
             perturbed = dict(state)
             noise = torch.randn(state[name].shape, generator=generator)
-            if name == "dynamics.scale_tril":
+            if name == "emissions.0.scale_tril":
                 noise = torch.tril(noise) * state[name].abs().amax()
             elif name == "transitions.transition_weights":
                 noise = noise * (1 - torch.eye(3))[..., None]

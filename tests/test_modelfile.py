@@ -131,9 +131,9 @@ def test_refuses_truncated_file(saved, keep):
 def test_refuses_wrong_shape(saved):
     path, _, _ = saved
     tensors, metadata = _file_parts(path)
-    tensors["dynamics.input_matrix"] = torch.zeros(2, 3, 5, dtype=torch.float64)
+    tensors["emissions.0.input_matrix"] = torch.zeros(2, 3, 5, dtype=torch.float64)
     save_file(tensors, str(path), metadata=metadata)
-    with pytest.raises(ModelFileError, match=r"'dynamics.input_matrix' has shape \[2, 3, 5\], the header implies \[2, 3, 4\]"):
+    with pytest.raises(ModelFileError, match=r"'emissions.0.input_matrix' has shape \[2, 3, 5\], the header implies \[2, 3, 4\]"):
         load_model(path)
 
 
@@ -145,9 +145,9 @@ def test_refuses_missing_and_unexpected_tensors(saved):
     with pytest.raises(ModelFileError, match="'transitions.transition_weights' is missing"):
         load_model(path)
     tensors["transitions.transition_weights"] = weights
-    tensors["dynamics.offset"] = torch.zeros(3, dtype=torch.float64)
+    tensors["emissions.0.offset"] = torch.zeros(3, dtype=torch.float64)
     save_file(tensors, str(path), metadata=metadata)
-    with pytest.raises(ModelFileError, match=r"unexpected tensors \['dynamics.offset'\]"):
+    with pytest.raises(ModelFileError, match=r"unexpected tensors \['emissions.0.offset'\]"):
         load_model(path)
 
 
@@ -165,9 +165,9 @@ def test_refuses_header_that_contradicts_tensors(saved):
 def test_refuses_non_finite_parameters(saved):
     path, _, _ = saved
     tensors, metadata = _file_parts(path)
-    tensors["dynamics.scale_tril"][0, 0, 0] = float("nan")
+    tensors["emissions.0.scale_tril"][0, 0, 0] = float("nan")
     save_file(tensors, str(path), metadata=metadata)
-    with pytest.raises(ModelFileError, match="'dynamics.scale_tril' holds non-finite values"):
+    with pytest.raises(ModelFileError, match="'emissions.0.scale_tril' holds non-finite values"):
         load_model(path)
 
 
@@ -180,7 +180,7 @@ class _Bomb:
 
 def test_never_unpickles(tmp_path):
     path = tmp_path / "model.safetensors"
-    path.write_bytes(pickle.dumps({"dynamics.transition_matrix": _Bomb(), "format": FORMAT}))
+    path.write_bytes(pickle.dumps({"emissions.0.transition_matrix": _Bomb(), "format": FORMAT}))
     with pytest.raises(ModelFileError, match="is not a readable safetensors model file"):
         load_model(path)
     # A torch.save file (a zip holding a pickle) is refused the same way.

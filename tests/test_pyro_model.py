@@ -77,8 +77,8 @@ def test_load_writes_every_view_of_a_buffer():
     state = pyro_model.state_from_sites(sites)
     pyro_model.load(state)
     # model.dynamics is also model.emissions[0]: both names must see the new values.
-    assert torch.equal(model.state_dict()["emissions.0.input_matrix"], state["dynamics.input_matrix"])
-    assert torch.equal(model.dynamics.input_matrix, state["dynamics.input_matrix"])
+    assert torch.equal(model.state_dict()["emissions.0.input_matrix"], state["emissions.0.input_matrix"])
+    assert torch.equal(model.dynamics.input_matrix, state["emissions.0.input_matrix"])
 
 
 def test_log_prior_factor_is_em_log_prior():

@@ -13,6 +13,7 @@ import robot
 from phasemodels.io import load_demonstration
 from phasemodels.modelfile import save_model
 from robot.commands import add_reproduce_arguments, attach_primitives, run_reproduce
+from robot.fast_filter import FastPhaseFilter
 from robot.sequencer import PhaseDecider
 from robot.sim import ValleyScene, simulate_demonstrations
 from robot.simulated_batch import SimulatedBatch, run_batch
@@ -70,6 +71,35 @@ def test_dwell_and_static_timeout():
 def test_bad_phase_order_raises():
     with pytest.raises(ValueError, match="permutation"):
         PhaseDecider([0, 0, 1])
+
+
+# -- the fast filter ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("options", [OPTIONS, {}], ids=["wrench+mirror+ordered", "paper"])
+def test_fast_filter_equals_the_torch_filter(valley_model, options):
+    demos, model, _ = valley_model
+    if options != OPTIONS:
+        model = pm.InputDrivenARHMM(3, **options)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", inference.ConvergenceWarning)
+            inference.fit_em(model, demos, restarts=1, seed=0, max_iter=10)
+    reference, fast = inference.PhaseFilter(model), FastPhaseFilter(model)
+    demo = demos[1]
+    for t in range(demo.num_samples):
+        expected = reference.update(demo.state[t], demo.wrench[t]).numpy()
+        # The same float64 formulas; only the grouping of a few sums differs.
+        np.testing.assert_allclose(fast.update(demo.state[t], demo.wrench[t]), expected, atol=1e-10, rtol=0)
+        if t > 0:
+            np.testing.assert_allclose(fast.filtered, reference.filtered.numpy(), atol=1e-10, rtol=0)
+    assert abs(fast.log_likelihood - reference.log_likelihood) <= 1e-10 * abs(reference.log_likelihood)
+
+
+def test_fast_filter_refuses_unknown_models():
+    model = pm.InputDrivenARHMM(2, transition_features=lambda state, wrench, goal: wrench[..., :1])
+    model.build(("x", "y", "z"), ("fx", "fy", "fz"))
+    with pytest.raises(ValueError, match="features"):
+        FastPhaseFilter(model)
 
 
 # -- runs ---------------------------------------------------------------------------------
@@ -137,24 +167,31 @@ def reproduce_args(*argv):
     return parser.parse_args(list(argv))
 
 
-def test_reproduce_command_writes_a_run_log(valley_model, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def model_files(valley_model, tmp_path_factory):
     demos, model, _ = valley_model
-    model_path = save_model(model, tmp_path / "model.safetensors", extras=attach_primitives(model, demos))
+    folder = tmp_path_factory.mktemp("models")
+    with_primitives = save_model(model, folder / "model.safetensors", extras=attach_primitives(model, demos))
+    without = save_model(model, folder / "bare.safetensors")
+    return with_primitives, without
+
+
+def test_reproduce_command_writes_a_run_log(model_files, tmp_path, capsys):
     out = tmp_path / "run.csv"
-    status = run_reproduce(reproduce_args(str(model_path), "--task", "valley", "--side", "left", "--max-time", "0.4", "--out", str(out)))
-    assert status == 1  # the time limit ended it before the goal
+    args = reproduce_args(str(model_files[0]), "--task", "valley", "--side", "left", "--max-time", "0.4", "--out", str(out))
+    assert run_reproduce(args) == 1  # the time limit ended it before the goal
     # Ticks at 0.01 .. 0.42 s: 0.41 s after the first tick is the first past the 0.4 s limit.
     assert len(pd.read_csv(out)) == 42 and "time limit" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("problem", ["missing", "no primitives", "wrong task"])
-def test_reproduce_command_rejects_bad_input(valley_model, tmp_path, capsys, problem):
-    demos, model, _ = valley_model
-    path = tmp_path / "model.safetensors"
-    if problem != "missing":
-        save_model(model, path, extras=None if problem == "no primitives" else attach_primitives(model, demos))
+@pytest.mark.parametrize("problem", ["missing", "no primitives", "wrong task", "existing output"])
+def test_reproduce_command_rejects_bad_input(model_files, tmp_path, capsys, problem):
+    path = {"missing": tmp_path / "none.safetensors", "no primitives": model_files[1]}.get(problem, model_files[0])
     task = "hose" if problem == "wrong task" else "valley"
-    status = run_reproduce(reproduce_args(str(path), "--task", task, "--out", str(tmp_path / "run.csv")))
+    out = tmp_path / "run.csv"
+    if problem == "existing output":
+        out.write_text("keep me")
+    status = run_reproduce(reproduce_args(str(path), "--task", task, "--out", str(out)))
     error = capsys.readouterr().err
     assert status == 2 and error.count("\n") == 1 and error.startswith("phasemodels reproduce: error:")
-    assert not (tmp_path / "run.csv").exists()
+    assert out.read_text() == "keep me" if problem == "existing output" else not out.exists()

@@ -117,7 +117,7 @@ def test_mean_field_posterior_covers_true_offset_velocities():
             model, demos, guide="normal", steps=150, lr=0.01, seed=seed, priors=priors,
             num_posterior_samples=100, pyro_model=pyro_factory(model),
         )
-        offsets = result.posterior_samples["dynamics.input_matrix"][:, :, :, -1]
+        offsets = result.posterior_samples["emissions.0.input_matrix"][:, :, :, -1]
         mean, std = offsets.mean(0), offsets.std(0)
         order = min(itertools.permutations(range(2)), key=lambda p: float((mean[list(p)] - true_offsets).abs().sum()))
         scores.append(((mean[list(order)] - true_offsets) / std[list(order)], float(std.max())))
@@ -146,7 +146,7 @@ def test_posterior_predictive_segmentation_averages_draws(easy_fit):
     single = posterior_predictive_segmentation(model, demos, point, method=SMOOTHER)
     torch.testing.assert_close(single, inference.posterior(model, demos, method=SMOOTHER).gamma)
     with pytest.raises(ValueError, match="same number of draws"):
-        uneven = {**point, "dynamics.scale_tril": point["dynamics.scale_tril"][:2]}
+        uneven = {**point, "emissions.0.scale_tril": point["emissions.0.scale_tril"][:2]}
         posterior_predictive_segmentation(model, demos, uneven, method=SMOOTHER)
 
 
@@ -161,7 +161,7 @@ def test_other_guides_fit_and_sample(easy_fit, guide):
     result = fit_svi(
         model, demos, guide=guide, steps=20, lr=1e-3, num_posterior_samples=4, pyro_model=pyro_factory(model)
     )
-    assert result.posterior_samples["dynamics.scale_tril"].shape == (4, 3, 3, 3)
+    assert result.posterior_samples["emissions.0.scale_tril"].shape == (4, 3, 3, 3)
     assert torch.isfinite(torch.tensor(result.log_likelihood))
 
 

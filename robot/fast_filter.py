@@ -1,0 +1,170 @@
+"""A numpy fast path of :class:`inference.PhaseFilter` for :class:`phasemodels.InputDrivenARHMM`.
+
+The torch filter spends most of a control tick in the overhead of some forty tiny
+tensor operations (building the step tensors three times per update, the mirror,
+the wrench term, the dynamics, the softmax). This class computes the same
+recursion with the same formulas on numpy arrays copied from the model once:
+
+* dynamics ``log N(s_{t+1} - s_t; (A_k - I) s_t + B_k [w_t, 1], Sigma_k)``,
+* the optional wrench term ``log N(c(w_t); mu_k, Lambda_k) + log |dc/dw|``,
+* input-driven softmax transitions (with the ``ordered`` mask),
+* the optional mirror of every step about the goal,
+
+and it is tested against :class:`inference.PhaseFilter` to 1e-10. It takes a
+snapshot of the parameters: build a new one after refitting. Models it does not
+know (a custom feature function, other emission terms) raise ``ValueError``; use
+:class:`inference.PhaseFilter` for those.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["FastPhaseFilter"]
+
+_FEATURES = ("force", "state", "force+state", "none")
+
+
+def _log_softmax(logits: np.ndarray) -> np.ndarray:
+    top = np.max(logits, axis=-1, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    shifted = logits - top
+    return shifted - np.log(np.sum(np.exp(shifted), axis=-1, keepdims=True))
+
+
+def _logsumexp(values: np.ndarray, axis: int) -> np.ndarray:
+    top = np.max(values, axis=axis, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    return np.squeeze(top, axis) + np.log(np.sum(np.exp(values - top), axis=axis))
+
+
+def _numpy(tensor) -> np.ndarray:
+    return tensor.detach().cpu().numpy().astype(np.float64)
+
+
+class FastPhaseFilter:
+    """Drop-in for ``inference.PhaseFilter(model)``: ``update(state, wrench) -> (K,)`` predictive probabilities.
+
+    Args:
+        model: a fitted :class:`phasemodels.InputDrivenARHMM` with built-in transition
+            features, its dynamics and optionally its wrench observation term.
+    """
+
+    def __init__(self, model):
+        from phasemodels.dynamics import LinearGaussianDynamics
+        from phasemodels.wrench_observation import WrenchObservation
+
+        if not getattr(model, "is_built", False):
+            raise ValueError("model: the fast filter needs a fitted model")
+        if model.features.name not in _FEATURES:
+            raise ValueError(f"model: the fast filter knows the features {_FEATURES}, not {model.features.name!r}")
+        kinds = [type(component) for component in model.emissions]
+        if kinds not in ([LinearGaussianDynamics], [LinearGaussianDynamics, WrenchObservation]):
+            raise ValueError(f"model: the fast filter knows dynamics and the wrench term, not {kinds}")
+        dynamics = model.dynamics
+        self.num_states = model.n_phases
+        self.features = model.features.name
+        self.goal = _numpy(model.goal)
+        eye = np.eye(dynamics.state_dim)
+        self._drift = _numpy(dynamics.transition_matrix) - eye  # (K, m, m)
+        self._input = _numpy(dynamics.input_matrix)  # (K, m, w + 1)
+        scale = _numpy(dynamics.scale_tril)
+        self._whiten = np.linalg.inv(scale)
+        self._dynamics_constant = -np.log(np.diagonal(scale, axis1=1, axis2=2)).sum(-1) - 0.5 * dynamics.state_dim * math.log(2 * math.pi)
+        self._wrench = None
+        if len(model.emissions) == 2:
+            term = model.emissions[1]
+            wrench_scale = _numpy(term.scale_tril)
+            constant = -np.log(np.diagonal(wrench_scale, axis1=1, axis2=2)).sum(-1) - 0.5 * term.wrench_dim * math.log(2 * math.pi)
+            self._wrench = (_numpy(term.mean), np.linalg.inv(wrench_scale), constant, term.force_scale, term.torque_scale)
+        transitions = model.transitions
+        self._initial_weights = _numpy(transitions.initial_weights)  # (K, D)
+        self._transition_weights = _numpy(transitions.transition_weights)  # (K, K, D)
+        self._allowed = transitions.allowed.cpu().numpy().astype(bool)
+        self._mirror = None
+        if model.mirror is not None:
+            self._mirror = (model.mirror_axis, model.state_flips.cpu().numpy(), model.wrench_flips.cpu().numpy())
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all samples; the next update is the first of a new run."""
+        self._previous = None
+        self._log_predicted: np.ndarray | None = None
+        self._log_filtered: np.ndarray | None = None
+        self.log_likelihood = 0.0
+        self.num_updates = 0
+
+    def update(self, state, wrench) -> np.ndarray:
+        """Take one sample and return the predictive ``(K,)`` probabilities (numpy)."""
+        state, wrench = np.asarray(state, dtype=np.float64), np.asarray(wrench, dtype=np.float64)
+        current, force, _ = self._step(state, wrench, state)
+        phi = self._phi(current, force)
+        if self._previous is None:
+            log_predicted = _log_softmax(_log_softmax(self._initial_weights @ phi))
+        else:
+            previous_state, previous_wrench = self._previous
+            late = self._dynamics(*self._step(previous_state, previous_wrench, state))
+            joint = self._log_predicted + late
+            evidence = _logsumexp(joint, 0)
+            self._log_filtered = joint - evidence
+            self.log_likelihood += float(evidence)
+            log_transition = _log_softmax(np.where(self._allowed, self._transition_weights @ phi, -np.inf))
+            log_predicted = _logsumexp(self._log_filtered[:, None] + log_transition, 0)
+        early = self._wrench_term(force) if self._wrench is not None else np.zeros(self.num_states)
+        joint = log_predicted + early
+        evidence = _logsumexp(joint, 0)
+        self._log_predicted = joint - evidence
+        self.log_likelihood += float(evidence)
+        self._previous = (state, wrench)
+        self.num_updates += 1
+        return np.exp(self._log_predicted)
+
+    @property
+    def predicted(self) -> np.ndarray:
+        """``(K,)`` p(rho_t | z_1..z_t)."""
+        if self._log_predicted is None:
+            raise RuntimeError("no sample yet: call update() first")
+        return np.exp(self._log_predicted)
+
+    @property
+    def filtered(self) -> np.ndarray | None:
+        """``(K,)`` p(rho_{t-1} | z_1..z_t), or ``None`` before the second sample."""
+        return None if self._log_filtered is None else np.exp(self._log_filtered)
+
+    def _step(self, current: np.ndarray, force: np.ndarray, following: np.ndarray):
+        """The step ``current -> following`` driven by ``force``, mirrored like the model does."""
+        if self._mirror is None:
+            return current, force, following - current
+        axis, state_flips, wrench_flips = self._mirror
+        sign = 1.0 if self.goal[axis] - current[axis] >= 0 else -1.0
+        state_factor = np.where(state_flips, sign, 1.0)
+        mirrored_current = self.goal + (current - self.goal) * state_factor
+        mirrored_following = self.goal + (following - self.goal) * state_factor
+        return mirrored_current, force * np.where(wrench_flips, sign, 1.0), mirrored_following - mirrored_current
+
+    def _phi(self, state: np.ndarray, force: np.ndarray) -> np.ndarray:
+        parts = {"force": [force], "state": [state - self.goal], "force+state": [force, state - self.goal], "none": []}
+        return np.concatenate(parts[self.features] + [np.ones(1)])
+
+    def _dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray) -> np.ndarray:
+        inputs = np.concatenate([force, np.ones(1)])
+        residual = increment - self._drift @ current - self._input @ inputs  # (K, m)
+        whitened = (self._whiten @ residual[:, :, None])[:, :, 0]
+        return -0.5 * np.sum(whitened * whitened, -1) + self._dynamics_constant
+
+    def _wrench_term(self, force: np.ndarray) -> np.ndarray:
+        mean, whiten, constant, force_scale, torque_scale = self._wrench
+        parts, log_jacobian = [], 0.0
+        for start, scale in ((0, force_scale), (3, torque_scale)):
+            vector = force[start : start + 3]
+            if vector.shape[0] == 0:
+                continue
+            magnitude = float(np.linalg.norm(vector))
+            compressed = scale * math.log1p(magnitude / scale)
+            ratio = compressed / magnitude if magnitude > 0 else 1.0
+            parts.append(vector * ratio)
+            log_jacobian += -math.log1p(magnitude / scale) + (vector.shape[0] - 1) * math.log(ratio)
+        whitened = (whiten @ (np.concatenate(parts) - mean)[:, :, None])[:, :, 0]
+        return -0.5 * np.sum(whitened * whitened, -1) + constant + log_jacobian

@@ -1,0 +1,132 @@
+"""The identifiability components: exact densities, exact posteriors, optimal M-steps."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+import inference
+import phasemodels as pm
+from phasemodels.synthetic import reference_model, sample_demonstrations
+from phasemodels.wrench_observation import WrenchObservation
+
+CONFIGS = {
+    "paper": {},
+    "wrench": dict(wrench_observation=True),
+    "ordered": dict(ordered=True),
+    "mirror": dict(mirror="x"),
+    "all": dict(wrench_observation=True, ordered=True, mirror="x"),
+}
+
+
+def fitted_model(options, num_phases=3, seed=0):
+    demos = sample_demonstrations(reference_model(num_phases), 2, 200, seed=seed)
+    model = pm.InputDrivenARHMM(num_phases, **options)
+    inference.fit_em(model, demos, restarts=1, seed=seed, max_iter=5, tol=1.0)
+    return model, demos
+
+
+def reference_log_joint(model, demo, path):
+    """log p(path, data) from the model's definition, written with numpy and scipy only."""
+    state, wrench, goal = demo.state, demo.wrench, demo.state[-1]
+    dyn, trans = model.dynamics, model.transitions
+    allowed = trans.allowed.numpy()
+    total = 0.0
+    for t, phase in enumerate(path):
+        sign = 1.0
+        if model.mirror is not None:
+            sign = 1.0 if goal[0] - state[t, 0] >= 0 else -1.0
+        flip = np.array([sign, 1.0, 1.0])
+        s_now = goal + flip * (state[t] - goal)
+        s_next = goal + flip * (state[t + 1] - goal)
+        w = flip * wrench[t]
+        phi = np.append(w, 1.0)
+        if t == 0:
+            logits = trans.initial_weights.numpy() @ phi
+            total += logits[phase] - np.logaddexp.reduce(logits)
+        else:
+            logits = np.where(allowed[path[t - 1]], trans.transition_weights.numpy()[path[t - 1]] @ phi, -np.inf)
+            total += logits[phase] - np.logaddexp.reduce(logits)
+        mean = dyn.transition_matrix[phase].numpy() @ s_now + dyn.input_matrix[phase].numpy() @ np.append(w, 1.0)
+        total += multivariate_normal(mean, dyn.covariance[phase].numpy()).logpdf(s_next)
+        if model.wrench_observation:
+            observation = model.emissions[1]
+            c, log_jacobian = observation.contact_coordinates(torch.as_tensor(w))
+            total += multivariate_normal(observation.mean[phase].numpy(), observation.covariance[phase].numpy()).logpdf(c.numpy())
+            total += float(log_jacobian)
+    return total
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_posteriors_match_enumeration_of_the_model_definition(name):
+    model, demos = fitted_model(CONFIGS[name], num_phases=2)
+    demo = pm.Demonstration(demos[0].time[:7], demos[0].state[:7], demos[0].wrench[:7], name="short")
+    posterior = inference.posterior(model, demo)
+    paths = list(itertools.product(range(2), repeat=demo.num_samples - 1))
+    scores = np.array([reference_log_joint(model, demo, p) for p in paths])
+    log_z = np.logaddexp.reduce(scores)
+    weights = np.exp(scores - log_z)
+    gamma = np.zeros((demo.num_samples - 1, 2))
+    for path, weight in zip(paths, weights):
+        gamma[np.arange(len(path)), path] += weight
+    # Float64 densities of order 10-100 nats: round-off far below 1e-8.
+    assert abs(float(posterior.log_likelihood) - log_z) < 1e-8 * abs(log_z)
+    np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
+
+
+def test_contact_coordinates_log_jacobian_is_exact():
+    observation = WrenchObservation(1, 6, 0.0, torch.float64)
+    generator = torch.Generator().manual_seed(0)
+    for trial in range(5):
+        wrench = torch.randn(6, generator=generator, dtype=torch.float64) * torch.tensor([5.0, 5, 5, 0.3, 0.3, 0.3], dtype=torch.float64)
+        jacobian = torch.autograd.functional.jacobian(lambda w: observation.contact_coordinates(w)[0], wrench)
+        _, log_jacobian = observation.contact_coordinates(wrench)
+        assert abs(float(torch.linalg.slogdet(jacobian)[1]) - float(log_jacobian)) < 1e-10
+
+
+@pytest.mark.parametrize("name", ["wrench", "ordered", "all"])
+def test_m_step_maximises_the_expected_objective_with_components(name):
+    from test_m_steps import complete_data_objective
+
+    model, demos = fitted_model(CONFIGS[name])
+    data = model.prepare(demos)
+    posterior = inference.forward_backward(model.potentials(data))
+    model.m_step(data, posterior)
+    best = complete_data_objective(model, data, posterior)
+    state = {key: value.clone() for key, value in model.state_dict().items()}
+    generator = torch.Generator().manual_seed(1)
+    names = [key for key in state if key.endswith(("mean", "scale_tril", "input_matrix", "transition_weights"))]
+    for key in names:
+        for trial in range(4):
+            perturbed = dict(state)
+            noise = torch.randn(state[key].shape, generator=generator, dtype=torch.float64)
+            if key.endswith("scale_tril"):
+                noise = torch.tril(noise)
+            if key.endswith("transition_weights"):
+                free = model.transitions.allowed & ~torch.eye(3, dtype=torch.bool)
+                noise = noise * free[..., None]
+            perturbed[key] = state[key] + 1e-4 * noise * (state[key].abs().amax() + 1e-3)
+            model.load_state_dict(perturbed)
+            assert complete_data_objective(model, data, posterior) < best, key
+    model.load_state_dict(state)
+
+
+def test_ordered_model_never_moves_backwards():
+    model, demos = fitted_model(CONFIGS["ordered"])
+    paths = inference.viterbi(model, demos)
+    for n, demo in enumerate(demos):
+        assert (np.diff(paths[n, : demo.num_samples - 1].numpy()) >= 0).all()
+    assert math.isinf(float(model.transitions.log_transition(torch.zeros(1, 1, 4, dtype=torch.float64))[0, 0, 2, 0]))
+
+
+def test_parameter_count_follows_the_components():
+    model, _ = fitted_model(CONFIGS["all"])
+    k, m, w, d = 3, 3, 3, 4
+    dynamics = k * (m * m + m * (w + 1) + m * (m + 1) // 2)
+    wrench = k * (w + w * (w + 1) // 2)
+    allowed_moves = 3  # 0->1, 0->2, 1->2 (forward only; staying is each row's reference)
+    transitions = (k - 1) * d + allowed_moves * d
+    assert model.num_free_parameters() == dynamics + wrench + transitions
