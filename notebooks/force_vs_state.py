@@ -36,14 +36,16 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib_inline.backend_inline import set_matplotlib_formats
 
 import inference
 from phasemodels import InputDrivenARHMM
 from robot.ablation import FEATURES, METRICS, plot_ablation, run_ablation, summarise
 from robot.ablation import ablation_demonstrations
-from robot.sim.plots import PHASE_COLOURS
 
+set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
+PHASE_COLOURS = ("tab:gray", "tab:blue", "tab:orange", "tab:green")  # shading of the true phases
 SIZES = (
     dict(seeds=10, models=("paper", "identifiable"), num_test=4, reproduction_runs=2, restarts=3, speed=1.0)
     if FULL

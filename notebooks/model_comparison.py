@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 import torch
 from matplotlib.figure import Figure
+from matplotlib_inline.backend_inline import set_matplotlib_formats
 
 import inference
 from phasemodels import InputDrivenARHMM
@@ -46,12 +47,15 @@ from phasemodels.evaluation import evaluate_segmentation
 from phasemodels.selection import select_phases
 from robot.sim import make_scene, simulate_demonstrations
 
+set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
 TASKS = ("valley", "corner", "hose")
 MAX_PHASES = 6 if FULL else 3
 RESTARTS = 3 if FULL else 1
 SPEED = 1.0 if FULL else 2.0  # the demonstrator's speed factor: 2 halves every demonstration
-SVI_STEPS = 1000 if FULL else 100
+SVI_STEPS = 1000 if FULL else 50
+# (model, number of fitted demonstrations) pairs; the small size skips the identifiable model on one.
+FITS = (("paper", 1), ("paper", 2), ("identifiable", 1), ("identifiable", 2)) if FULL else (("paper", 1), ("paper", 2), ("identifiable", 2))
 FIGURES = Path(os.environ.get("PHASEMODELS_FIGURES", "../docs/figures"))
 warnings.simplefilter("ignore", inference.ConvergenceWarning)  # the tables' `converged` column says it
 
@@ -71,17 +75,16 @@ def model_options(task: str, variant: str) -> dict:
 demos = {task: simulate_demonstrations(task, 3, seed=0, speed=SPEED) for task in TASKS}
 rows = []
 for task in TASKS:
-    for variant in ("paper", "identifiable"):
-        for count in (1, 2):
-            result = select_phases(
-                demos[task][:count], max_phases=MAX_PHASES, criterion="bic", restarts=RESTARTS, seed=0,
-                heldout=[demos[task][2]], progress=False, **model_options(task, variant),
-            )
-            table = result.table.assign(task=task, model=variant, demos=count)
-            steps = np.array([result.fits[k].num_steps for k in table["K"]])
-            paper_count = np.array([result.models[k].num_free_parameters("paper") for k in table["K"]])
-            table["bic_paper"] = -2.0 * table["log_likelihood"] + paper_count * np.log(steps)
-            rows.append(table)
+    for variant, count in FITS:
+        result = select_phases(
+            demos[task][:count], max_phases=MAX_PHASES, criterion="bic", restarts=RESTARTS, seed=0,
+            heldout=[demos[task][2]], progress=False, **model_options(task, variant),
+        )
+        table = result.table.assign(task=task, model=variant, demos=count)
+        steps = np.array([result.fits[k].num_steps for k in table["K"]])
+        paper_count = np.array([result.models[k].num_free_parameters("paper") for k in table["K"]])
+        table["bic_paper"] = -2.0 * table["log_likelihood"] + paper_count * np.log(steps)
+        rows.append(table)
 selection = pd.concat(rows, ignore_index=True)
 selection[["task", "model", "demos", "K", "log_likelihood", "num_parameters", "bic", "bic_paper", "aic",
            "heldout_log_likelihood_per_step", "converged"]].round(2)
@@ -118,6 +121,8 @@ for column, task in enumerate(TASKS):
         ax = axes[row, column]
         for count, colour in ((1, "C0"), (2, "C1")):
             part = selection[(selection["task"] == task) & (selection["model"] == variant) & (selection["demos"] == count)]
+            if part.empty:  # not fitted at the small size
+                continue
             steps = sum(d.num_samples - 1 for d in demos[task][:count])
             ax.plot(part["K"], part["bic"] / steps, "o-", color=colour, label=f"BIC-{count} (model count)")
             ax.plot(part["K"], part["bic_paper"] / steps, "s--", color=colour, label=f"BIC-{count} (paper count)")
@@ -141,6 +146,8 @@ for ax, task in zip(axes, TASKS):
     for variant, colour in (("paper", "C0"), ("identifiable", "C2")):
         for count, style in ((1, ":"), (2, "-")):
             part = selection[(selection["task"] == task) & (selection["model"] == variant) & (selection["demos"] == count)]
+            if part.empty:
+                continue
             ax.plot(part["K"], part["heldout_log_likelihood_per_step"], "o" + style, color=colour,
                     label=f"{variant}, {count} demo(s)")
     ax.set_title(f"{task}: held-out log-likelihood per step", fontsize=10)

@@ -33,14 +33,16 @@ from pathlib import Path
 import numpy as np
 import torch
 from matplotlib.figure import Figure
+from matplotlib_inline.backend_inline import set_matplotlib_formats
 
 import inference
 import robot
 from phasemodels import InputDrivenARHMM
 from robot.sim import Hose, simulate_demonstrations
-from robot.sim.plots import PHASE_COLOURS
 
+set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
+PHASE_COLOURS = ("tab:gray", "tab:blue", "tab:orange", "tab:green")  # shading of the true phases
 RESTARTS = 3 if FULL else 1
 SPEED = 1.0 if FULL else 2.0  # the demonstrator's speed factor: 2 halves every demonstration
 REPRODUCTION_TIME = 10.0 if FULL else 5.0  # s of simulated reproduction (a hose run takes about 3 s)
@@ -161,5 +163,5 @@ for ax, unit in zip(axes, ("force (N)", "torque (N m)", "phase", "orientation (d
     ax.set_ylabel(unit)
     ax.legend(fontsize=7, loc="upper left")
 axes[-1].set_xlabel("time (s)")
-axes[0].set_title(f"hose reproduction: {run.stop_reason}, success = {run.success}", fontsize=10)
+axes[0].set_title(f"hose reproduction: stopped on {run.stop_reason!r}, success = {run.success}", fontsize=10)
 figure

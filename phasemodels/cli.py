@@ -34,11 +34,14 @@ class Subcommand:
         help: one line for ``phasemodels --help``.
         add_arguments: adds the subcommand's arguments to its parser.
         run: runs it and returns the exit status.
+        lazy: its arguments come from a ``robot`` module, which is imported only
+            when this subcommand is the one asked for.
     """
 
     help: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
+    lazy: bool = False
 
 
 # -- shared helpers -----------------------------------------------------------------------
@@ -163,6 +166,11 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300, help="EM iterations per restart (default 300)")
     parser.add_argument("--method", choices=("em", "svi"), default="em")
+    parser.add_argument("--wrench-observation", action="store_true",
+                        help="model the wrench per phase (contact states become identifiable)")
+    parser.add_argument("--mirror", choices=("x", "y", "z"), help="one phase for both sides of a chamfer symmetric about this axis")
+    parser.add_argument("--ordered", action="store_true", help="phases only move forward in their order")
+    parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
     parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
     _add_bag_topics(parser)
@@ -181,16 +189,18 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--method svi: svi is not available yet")
     demos = _load_demos(args.demos, args)
     fit_options = {"max_iter": args.max_iter}
+    options = {"wrench_observation": args.wrench_observation, "mirror": args.mirror, "ordered": args.ordered}
     if args.phases == "auto":
         selection = select_phases(
-            demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed, fit_options=fit_options
+            demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed,
+            fit_options=fit_options, **options,
         )
         print(selection.table.to_string(index=False))
         print(f"chosen K = {selection.best} (by bic)")
         n_phases, model, result = selection.best, selection.best_model, selection.fits[selection.best]
     else:
         n_phases = args.phases
-        model = InputDrivenARHMM(n_phases, args.transition_features)
+        model = InputDrivenARHMM(n_phases, args.transition_features, **options)
         result = inference.fit_em(model, demos, restarts=args.restarts, seed=args.seed, **fit_options)
     summary = fit_summary(result, args.restarts, "em", seed=args.seed)
     if fit_svi is not None:  # SVI starts from the EM fit, as inference.fit_svi asks
@@ -198,7 +208,8 @@ def run_fit(args: argparse.Namespace) -> int:
         summary.update(method="svi", initialised_by="em", log_likelihood=float(svi.log_likelihood),
                        log_likelihood_per_step=float(svi.log_likelihood) / summary["num_steps"], svi_steps=len(svi.elbo))
     summary["demonstrations"] = [demo.name for demo in demos]
-    save_model(model, out, summary, overwrite=args.force)
+    extras = None if args.no_primitives else _lazy("robot.commands", "attach_primitives")(model, demos)
+    save_model(model, out, summary, extras=extras, overwrite=args.force)
     print(f"fitted {n_phases} phases: log-likelihood {summary['log_likelihood']:.6g}; saved {out}")
     return 0
 
@@ -315,90 +326,18 @@ def run_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- demo ---------------------------------------------------------------------------------
+# -- subcommands that act (robot) ------------------------------------------------------------
 
 
-def _demo_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="phasemodels-demo", metavar="DIR", help="directory to write (default phasemodels-demo)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--force", action="store_true", help="replace earlier demo output in DIR")
+def _lazy(module: str, name: str) -> Callable:
+    """A function of a ``robot`` module, imported only when that subcommand runs."""
 
+    def call(*args):
+        import importlib
 
-DEMO_PHASES, DEMO_DEMOS, DEMO_SAMPLES, DEMO_MAX_PHASES, DEMO_RESTARTS, DEMO_MAX_ITER = 3, 5, 1000, 5, 2, 10
+        return getattr(importlib.import_module(module), name)(*args)
 
-
-def run_demo(args: argparse.Namespace) -> int:
-    """The pipeline on synthetic data: sample, choose K, fit, save, segment, score, plot."""
-    import numpy as np
-
-    import inference
-    from phasemodels.io import save_demonstrations
-    from phasemodels.modelfile import fit_summary, save_model
-    from phasemodels.selection import select_phases
-    from phasemodels.synthetic import best_permutation_accuracy, reference_model, sample_demonstrations
-
-    out = Path(args.out)
-    targets = [out / "model.safetensors", out / "segmentation.png"]
-    targets += [out / f"demo_{i:03d}.csv" for i in range(DEMO_DEMOS)]
-    existing = [path for path in targets if path.exists()]
-    if existing and not args.force:
-        raise UsageError(f"{existing[0]}: exists already; pass --force to replace it")
-    start = time.perf_counter()
-    truth = reference_model(DEMO_PHASES)
-    demos = sample_demonstrations(truth, DEMO_DEMOS, DEMO_SAMPLES, args.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    save_demonstrations(demos, out, stem="demo", overwrite=True)
-    print(f"sampled {DEMO_DEMOS} demonstrations of {DEMO_SAMPLES} samples from a {DEMO_PHASES}-phase model into {out}")
-    selection = select_phases(
-        demos, DEMO_MAX_PHASES, "bic", restarts=DEMO_RESTARTS, seed=args.seed, fit_options={"max_iter": DEMO_MAX_ITER}
-    )
-    print(selection.table.to_string(index=False))
-    model, k = selection.best_model, selection.best
-    print(f"chosen K = {k} (by bic; the truth is {DEMO_PHASES})")
-    save_model(model, out / "model.safetensors", fit_summary(selection.fits[k], DEMO_RESTARTS), overwrite=True)
-    paths = inference.viterbi(model, demos).cpu().numpy()
-    labels = np.concatenate([demo.phase[:-1] for demo in demos])
-    predicted = np.concatenate([path[: demo.num_samples - 1] for path, demo in zip(paths, demos)])
-    accuracy = best_permutation_accuracy(labels, predicted, max(k, DEMO_PHASES))
-    print(f"segmentation accuracy (Viterbi, best label permutation): {accuracy:.4f}")
-    figure = _segmentation_figure(segmentation_table(model, demos[0]), demos[0])
-    _save_figure(figure, out / "segmentation.png")
-    print(f"wrote {out / 'model.safetensors'} and {out / 'segmentation.png'} in {time.perf_counter() - start:.1f} s")
-    return 0
-
-
-def _segmentation_figure(table, demo):
-    """Phase posteriors of one demonstration over time, above its true and Viterbi phases."""
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(8, 4.5), layout="constrained")
-    top, bottom = figure.subplots(2, 1, sharex=True, height_ratios=(3, 1))
-    probabilities = [column for column in table.columns if column.startswith("p_")]
-    top.stackplot(table["time"], table[probabilities].to_numpy().T, labels=[f"phase {c[2:]}" for c in probabilities])
-    top.set_ylabel("p(phase | demonstration)")
-    top.set_ylim(0, 1)
-    top.legend(loc="upper right", fontsize="small")
-    top.set_title(demo.name)
-    bottom.step(demo.time, demo.phase, where="post", color="k", label="true phase")
-    bottom.step(table["time"], table["phase"], where="post", color="C3", linestyle="--", label="Viterbi (model labels)")
-    bottom.set_xlabel("time (s)")
-    bottom.set_ylabel("phase")
-    bottom.legend(loc="upper left", fontsize="small")
-    return figure
-
-
-# -- not yet available ----------------------------------------------------------------------
-
-
-def _rest_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("arguments", nargs=argparse.REMAINDER)
-
-
-def _not_available(name: str) -> Callable[[argparse.Namespace], int]:
-    def run(args: argparse.Namespace) -> int:
-        raise UsageError(f"{name} is not available yet")
-
-    return run
+    return call
 
 
 SUBCOMMANDS: dict[str, Subcommand] = {
@@ -406,22 +345,32 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "select": Subcommand("choose the number of phases (BIC, AIC, held-out)", _select_arguments, run_select),
     "segment": Subcommand("label every sample of a demonstration with its phase", _segment_arguments, run_segment),
     "simulate": Subcommand("simulate demonstrations of a task", _simulate_arguments, run_simulate),
-    "reproduce": Subcommand("reproduce a task with a model (simulator or FRI)", _rest_arguments, _not_available("reproduce")),
-    "ablate": Subcommand("compare transition features", _rest_arguments, _not_available("ablate")),
-    "demo": Subcommand("the whole pipeline on built-in synthetic data", _demo_arguments, run_demo),
+    "reproduce": Subcommand(
+        "reproduce a task with a model (simulator or FRI)",
+        _lazy("robot.commands", "add_reproduce_arguments"), _lazy("robot.commands", "run_reproduce"), lazy=True,
+    ),
+    "ablate": Subcommand(
+        "compare transition features over many seeds",
+        _lazy("robot.ablation", "add_ablate_arguments"), _lazy("robot.ablation", "run_ablate"), lazy=True,
+    ),
+    "demo": Subcommand(
+        "the whole pipeline on the simulated valley: demonstrate, choose K, fit, learn, reproduce, report",
+        _lazy("robot.commands", "add_demo_arguments"), _lazy("robot.commands", "run_demo"), lazy=True,
+    ),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every subcommand in :data:`SUBCOMMANDS`."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of the subcommands; lazy ones get their arguments only when ``command`` is theirs."""
     parser = argparse.ArgumentParser(
         prog="phasemodels", description="Segment in-contact robot demonstrations into phases."
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, command in SUBCOMMANDS.items():
-        sub = commands.add_parser(name, help=command.help, description=command.help)
-        command.add_arguments(sub)
-        sub.set_defaults(run=command.run)
+    for name, spec in SUBCOMMANDS.items():
+        sub = commands.add_parser(name, help=spec.help, description=spec.help)
+        if not spec.lazy or command in (None, name):
+            spec.add_arguments(sub)
+        sub.set_defaults(run=spec.run)
     return parser
 
 
@@ -432,7 +381,9 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 success, 2 bad input)."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    asked = next((word for word in argv if not word.startswith("-")), None)
+    args = build_parser(asked if asked in SUBCOMMANDS else None).parse_args(argv)
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         try:

@@ -223,7 +223,7 @@ def summarise(frame: pd.DataFrame) -> pd.DataFrame:
 
 
 def plot_ablation(frame: pd.DataFrame, path=None) -> Figure:
-    """Bars of each metric's mean (± std over seeds) per feature set; one row of panels per task.
+    """Bars of each metric's mean (± std over seeds, dots: single seeds) per feature set; a row per task.
 
     Models are side-by-side bars. Saved to ``path`` when given (format from its suffix).
     """
@@ -232,7 +232,7 @@ def plot_ablation(frame: pd.DataFrame, path=None) -> Figure:
     metrics = [m for m in METRICS if table[f"{m}_mean"].notna().any()]
     figure = Figure(figsize=(3.4 * len(metrics), 2.9 * len(tasks)), layout="constrained")
     axes = np.atleast_2d(figure.subplots(len(tasks), len(metrics), squeeze=False))
-    models = list(dict.fromkeys(table["model"]))
+    models = [model for model in MODELS if model in set(table["model"])]
     width = 0.8 / len(models)
     for row, task in enumerate(tasks):
         for column, metric in enumerate(metrics):
@@ -242,7 +242,12 @@ def plot_ablation(frame: pd.DataFrame, path=None) -> Figure:
             for index, model in enumerate(models):
                 part = table[(table["task"] == task) & (table["model"] == model)].set_index("features").reindex(features)
                 ax.bar(positions + (index - (len(models) - 1) / 2) * width, part[f"{metric}_mean"], width,
-                       yerr=part[f"{metric}_std"].fillna(0.0), capsize=3, label=f"{model} model", color=f"C{index}")
+                       yerr=part[f"{metric}_std"].fillna(0.0), capsize=3, label=f"{model} model", color=f"C{index}",
+                       alpha=0.6)
+                seeds = frame[(frame["task"] == task) & (frame["model"] == model)]
+                offsets = positions + (index - (len(models) - 1) / 2) * width
+                x = seeds["features"].map(dict(zip(features, offsets)))
+                ax.plot(x, seeds[metric], ".", color="k", markersize=3)  # one dot per seed
             ax.set_xticks(positions, features)
             ax.set_title(f"{task}: {METRIC_LABELS[metric]}", fontsize=9)
             if metric != "detection_delay":
@@ -266,6 +271,8 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reproduction-runs", type=int, default=2,
                         help="simulated reproductions per fit, 0 to skip (default: 2)")
     parser.add_argument("--restarts", type=int, default=3, help="EM restarts (default: 3)")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="the simulated demonstrator's speed factor; 2 halves every demonstration (default: 1)")
     parser.add_argument("--out", required=True, help="output directory (per-job results are kept in OUT/jobs)")
     parser.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
     parser.add_argument("--ray", default=None, metavar="ADDRESS", help="run the jobs on this Ray cluster")
@@ -279,6 +286,8 @@ def run_ablate(args: argparse.Namespace) -> int:
     for name in ("seeds", "test_demos", "restarts"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if not args.speed > 0:
+        raise ValueError(f"--speed must be positive, got {args.speed}")
     if args.reproduction_runs < 0:
         raise ValueError(f"--reproduction-runs must be non-negative, got {args.reproduction_runs}")
     out = Path(args.out)
@@ -286,6 +295,7 @@ def run_ablate(args: argparse.Namespace) -> int:
     frame = run_ablation(
         args.tasks, args.features, args.seeds, out / "jobs", workers=args.workers, ray_address=args.ray,
         models=args.models, num_test=args.test_demos, reproduction_runs=args.reproduction_runs, restarts=args.restarts,
+        speed=args.speed,
     )
     frame.to_csv(out / "ablation.csv", index=False)
     table = summarise(frame)

@@ -16,7 +16,8 @@ def _arguments(out) -> argparse.Namespace:
     add_ablate_arguments(parser)
     return parser.parse_args([
         "--tasks", "valley", "--features", "force", "state", "--models", "paper", "--seeds", "2",
-        "--test-demos", "1", "--reproduction-runs", "0", "--restarts", "1", "--workers", "1", "--out", str(out),
+        "--test-demos", "1", "--reproduction-runs", "0", "--restarts", "1", "--speed", "2", "--workers", "1",
+        "--out", str(out),
     ])
 
 

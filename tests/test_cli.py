@@ -96,11 +96,12 @@ def test_fit_never_overwrites_without_force(workspace):
     assert model_path.read_bytes() == before
 
 
-def test_unavailable_subcommands_exit_2(workspace):
-    directory, paths, _ = workspace
-    for arguments in (("reproduce", "model.safetensors", "--task", "valley"), ("ablate",)):
-        result = phasemodels(*arguments, cwd=directory)
-        assert (result.returncode, result.stderr.strip()) == (2, f"phasemodels {arguments[0]}: error: {arguments[0]} is not available yet")
+def test_robot_subcommands_are_imported_only_when_asked_for():
+    code = (
+        "import sys; from phasemodels.cli import build_parser; build_parser('fit'); "
+        "sys.exit(1 if any(m.split('.')[0] == 'robot' for m in sys.modules) else 0)"
+    )
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
 def _write(directory, name, text):

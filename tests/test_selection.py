@@ -27,11 +27,15 @@ REQUIRED_HITS = 4
 #   K = 3 (3 x 600 samples): K - 1 worse by 500 .. 780,  K + 1 worse by 380 .. 395
 #   K = 4 (3 x 1000 samples): K - 1 worse by 200 .. 570, K + 1 worse by 470 .. 505
 # (at 3 x 400 samples K = 4 lost to K = 3 in 3 of 3 seeds, hence the longer data).
+# The test uses 300 and 500 samples for K = 2 and 3: the K - 1 margin grows about in
+# proportion to the data (the likelihood gain does, the penalty only with log n), so
+# there it is still about 600 and 400, while the K + 1 margin hardly changes.
 # The K + 1 margin is the extra parameters' penalty (about 55 log n) minus twice a
 # log-likelihood gain of only 1 .. 25 nats, so it is nearly deterministic; the
-# K - 1 margin varies with how long each phase is visited, and its smallest value
-# over the seeds is still several times its seed-to-seed spread. A miss would
-# need an unusually short phase, which 1 seed in 5 is allowed to have.
+# K - 1 margin varies with how long each phase is visited: every measured seed
+# chose the true K (15 of 15), but for K = 4 the smallest margin (200, seed 1) is
+# only about 1.5 times the seed-to-seed spread (about 150), so a seed with an
+# unusually short phase can lose; 4 of 5 allows that one miss.
 # Fits of K + 1 phases are stopped after two EM iterations to keep this fast: a
 # fully converged K + 1 fit gains about 20 nats over K (measured with 300
 # iterations on 3 x 1000 samples of K = 3), a tenth of the 200 nats it would need
