@@ -91,6 +91,7 @@ def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="MODEL", help="model file written by 'phasemodels fit' (with primitives)")
     parser.add_argument("--task", choices=TASKS, help="simulated task to reproduce")
     parser.add_argument("--fri", type=int, metavar="PORT", help="serve a KUKA controller over FRI on PORT")
+    parser.add_argument("--timeout", type=float, default=1.0, help="--fri: stop after this many seconds of silence (default 1)")
     parser.add_argument("--start", type=_start, metavar="X,Y,Z", help="start position in m (default: the task's)")
     parser.add_argument("--side", help="valley: left or right start (default left)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
@@ -123,27 +124,36 @@ def _reproduce(args: argparse.Namespace) -> int:
         raise CommandError(f"--out {out}: exists already; pass --force to replace it")
     if not out.parent.is_dir():
         raise CommandError(f"--out {out}: directory {out.parent} does not exist")
-    if args.fri is not None:
-        raise CommandError("--fri: serving a KUKA controller is not available yet; use --task")
-    if args.task is None:
-        raise CommandError("give --task valley|corner|hose (or --fri PORT)")
+    if (args.fri is None) == (args.task is None):
+        raise CommandError("give either --task valley|corner|hose or --fri PORT")
     model, header = load_model(args.model)
     primitives = load_primitives(args.model, header)
-    rotational = robot.sim.make_scene(args.task).rotational
-    if rotational != (tuple(model.state_names[3:]) == ("rx", "ry", "rz")):
-        raise CommandError(
-            f"{args.model}: a model of state {list(model.state_names)} cannot drive the {args.task} task"
-        )
-    backend_type = {"valley": robot.sim.Valley, "corner": robot.sim.Corner, "hose": robot.sim.Hose}[args.task]
-    backend = backend_type(args.start, side=args.side, seed=args.seed, time_limit=args.max_time + 1.0)
     limits = SafetyLimits(max_force=args.max_force, max_time=args.max_time)
+    if args.fri is not None:
+        from robot.fri import FRIBackend
+
+        # The model must have been trained in the frame FRI reports: msrCartPos (base frame) and
+        # estExtTcpFT, which the robot program must express in the base frame too.
+        backend = FRIBackend(port=args.fri, timeout=args.timeout)
+    else:
+        rotational = robot.sim.make_scene(args.task).rotational
+        if rotational != (tuple(model.state_names[3:]) == ("rx", "ry", "rz")):
+            raise CommandError(
+                f"{args.model}: a model of state {list(model.state_names)} cannot drive the {args.task} task"
+            )
+        backend_type = {"valley": robot.sim.Valley, "corner": robot.sim.Corner, "hose": robot.sim.Hose}[args.task]
+        backend = backend_type(args.start, side=args.side, seed=args.seed, time_limit=args.max_time + 1.0)
     try:
         log = Sequencer(model, primitives, backend, limits).run()
     finally:
         backend.close()
     log.save(out, overwrite=args.force)
+    where = args.task or f"FRI port {args.fri}"
+    if args.fri is not None:  # a real robot's success is judged by the person watching it
+        print(f"{where}: stopped after {log.duration:.2f} s ({log.stop_reason}); wrote {out}")
+        return 0
     outcome = "reached the goal" if log.success else "did not reach the goal"
-    print(f"{args.task}: {outcome} after {log.duration:.2f} s ({log.stop_reason}); wrote {out}")
+    print(f"{where}: {outcome} after {log.duration:.2f} s ({log.stop_reason}); wrote {out}")
     return 0 if log.success else 1
 
 
