@@ -10,6 +10,8 @@ from .messages import filter_predict, filter_update, forward_backward, forward_f
 from .online import OnlineModel, PhaseFilter
 from .queries import filtered, posterior, viterbi
 from .potentials import Filtered, HMMPotentials, Posterior
+from .runner import job_hash, run_jobs
+from .selection import SelectionResult, select_phases
 from .regression import LinearGaussianFit, linear_gaussian_log_prior, weighted_linear_regression
 from .softmax_regression import SoftmaxFit, fit_softmax_regression, masked_log_softmax, softmax_objective
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
@@ -26,6 +28,7 @@ __all__ = [
     "OnlineModel",
     "PhaseFilter",
     "Posterior",
+    "SelectionResult",
     "SoftmaxFit",
     "filter_predict",
     "filter_update",
@@ -34,6 +37,7 @@ __all__ = [
     "forward_backward",
     "filtered",
     "forward_filter",
+    "job_hash",
     "kmeans",
     "linear_gaussian_log_prior",
     "log_partition",
@@ -41,6 +45,8 @@ __all__ = [
     "most_likely_path",
     "posterior",
     "reseed_dead_phases",
+    "run_jobs",
+    "select_phases",
     "softmax_objective",
     "viterbi",
     "weighted_linear_regression",
