@@ -34,7 +34,7 @@ def identifiable_options(task: str) -> dict[str, Any]:
 
 
 def evaluate_task(
-    task: str, seed: int, model_options: dict[str, Any], num_test: int = 4, restarts: int = 3
+    task: str, seed: int, model_options: dict[str, Any], num_test: int = 4, restarts: int = 5
 ) -> dict[str, float]:
     """Fit on two demonstrations of ``task`` and score on ``num_test`` unseen ones.
 

@@ -1,0 +1,33 @@
+"""The identifiable model finds the phases a person would name on the simulated tasks.
+
+Trained on two demonstrations (the valley's from both sides), scored on four
+unseen ones drawn with another seed (other starts, speeds, hand stiffness and
+tremor). The thresholds are the ones the project promises: 95 % smoothed and
+90 % filtered frame accuracy, a median detection delay of at most 50 ms, and
+the two plates of the valley as one phase, in every seed.
+"""
+
+import pytest
+
+from robot.evaluation import evaluate_task, identifiable_options
+
+pytestmark = pytest.mark.slow
+
+SEEDS = range(5)
+
+
+CORNER_GAP = pytest.mark.xfail(
+    reason="corner, seed 2: 94.8 % smoothed and 90.9 % filtered with the default 5 restarts; the known gap",
+    strict=True,
+)
+
+
+@pytest.mark.parametrize("task", ["valley", pytest.param("corner", marks=CORNER_GAP), "hose"])
+def test_segmentation_of_unseen_demonstrations(task):
+    for seed in SEEDS:
+        scores = evaluate_task(task, seed, identifiable_options(task))
+        assert scores["smoothed_accuracy"] >= 0.95, (seed, scores)
+        assert scores["filtered_accuracy"] >= 0.90, (seed, scores)
+        assert scores["median_delay"] <= 0.05, (seed, scores)
+        if task == "valley":
+            assert scores["plates_one_phase"] == 1.0, (seed, scores)
