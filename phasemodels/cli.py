@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import secrets
 import sys
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
+
+from phasemodels.files import write_atomically
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 FEATURE_CHOICES = ("force", "state", "force+state", "none")
@@ -106,17 +107,6 @@ def _check_output(path: str | os.PathLike, force: bool) -> Path:
     return path
 
 
-def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """``write(temporary)`` beside ``path``, then rename into place; nothing is left on failure."""
-    temporary = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp{path.suffix}"
-    try:
-        write(temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
 def _check_figure_format(path: Path) -> None:
     from matplotlib.figure import Figure
 
@@ -127,7 +117,7 @@ def _check_figure_format(path: Path) -> None:
 
 def _save_figure(figure, path: Path) -> None:
     fmt = path.suffix.lstrip(".").lower()
-    _write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120))
+    write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120))
 
 
 def segmentation_table(model, demo):
@@ -296,7 +286,7 @@ def run_segment(args: argparse.Namespace) -> int:
     if out is None:
         table.to_csv(sys.stdout, index=False)
     else:
-        _write_atomically(out, lambda temporary: table.to_csv(temporary, index=False))
+        write_atomically(out, lambda temporary: table.to_csv(temporary, index=False))
     return 0
 
 

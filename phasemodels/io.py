@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import os
 import re
-import secrets
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from phasemodels.files import write_atomically
 from phasemodels.demonstration import (
     FORCE_NAMES,
     MIN_SAMPLES,
@@ -197,19 +197,14 @@ def save_demonstration(
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path}: directory {path.parent} does not exist")
     frame = pd.DataFrame(table)
-    # A fresh name beside the target (same file system, so the rename is atomic);
-    # created by the writer itself, so the file gets the user's usual permissions.
-    temporary = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
-    try:
+    def write(temporary: Path) -> None:
         if file_format == ".csv":
             # pandas writes float64 with repr, the shortest text that reads back exactly.
             frame.to_csv(temporary, index=False)
         else:
             frame.to_parquet(temporary, index=False)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+
+    write_atomically(path, write)
     return path
 
 

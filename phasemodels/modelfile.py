@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -38,6 +37,7 @@ from safetensors.torch import save_file
 from inference import EMResult
 
 from .features import BUILTIN, FeatureFunction, resolve_features
+from .files import write_atomically
 from .model import InputDrivenARHMM
 
 FORMAT = "phasemodels-model"
@@ -171,13 +171,7 @@ def save_model(
     except (TypeError, ValueError) as error:
         raise ModelFileError(path, f"the fit summary or extras are not plain JSON ({error})") from None
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "header": text}
-    temporary = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
-    try:
-        save_file(tensors, str(temporary), metadata=metadata)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    write_atomically(path, lambda temporary: save_file(tensors, str(temporary), metadata=metadata))
     return path
 
 
