@@ -39,9 +39,18 @@ def softmax_objective(
     weights: Tensor, features: Tensor, counts: Tensor, precision: Tensor, allowed: Tensor | None = None
 ) -> Tensor:
     """``(R,)`` penalised expected log-likelihood of each row (classes outside ``allowed`` have probability 0)."""
+    return _objective(weights, features, counts, precision, allowed)[0]
+
+
+def _objective(weights, features, counts, precision, allowed) -> tuple[Tensor, Tensor]:
+    """The objective and the ``(R, n, K)`` log-probabilities it was computed from."""
+    if allowed is not None and bool(allowed.all()):
+        allowed = None
     log_probs = masked_log_softmax(torch.einsum("rkd,nd->rnk", weights, features), allowed)
-    fit = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs)).sum((-2, -1))
-    return fit - 0.5 * (precision * weights.square()).sum((-2, -1))
+    terms = counts * log_probs
+    if allowed is not None:  # structural zeros: 0 * -inf is 0 here
+        terms = torch.where(counts > 0, terms, torch.zeros_like(terms))
+    return terms.sum((-2, -1)) - 0.5 * (precision * weights.square()).sum((-2, -1)), log_probs
 
 
 def masked_log_softmax(logits: Tensor, allowed: Tensor | None) -> Tensor:
@@ -83,13 +92,13 @@ def fit_softmax_regression(
     free[rows, reference] = False
     row_mask = allowed[:, None, :]
     weights = initial_weights * free[..., None]
-    objective = softmax_objective(weights, features, counts, precision, row_mask)
+    objective, log_probs = _objective(weights, features, counts, precision, row_mask)
     totals = counts.sum(-1)  # (R, n)
     free_flat = free[..., None].expand(-1, -1, dim).reshape(num_rows, -1)
     converged = False
     iteration = 0
     for iteration in range(1, max_iter + 1):
-        probs = masked_log_softmax(torch.einsum("rkd,nd->rnk", weights, features), row_mask).exp()
+        probs = log_probs.exp()
         residual = counts - totals[..., None] * probs
         gradient = (torch.einsum("rnk,nd->rkd", residual, features) - precision * weights).reshape(num_rows, -1)
         gradient = gradient * free_flat
@@ -105,16 +114,17 @@ def fit_softmax_regression(
         step_full = step.reshape(num_rows, num_classes, dim)
         size = torch.ones(num_rows, dtype=weights.dtype, device=weights.device)
         accepted = torch.zeros(num_rows, dtype=torch.bool, device=weights.device)
-        candidate_objective = objective
+        candidate_objective, candidate_log_probs = objective, log_probs
         for _ in range(40):
             candidate = weights + size[:, None, None] * step_full
-            candidate_objective = softmax_objective(candidate, features, counts, precision, row_mask)
+            candidate_objective, candidate_log_probs = _objective(candidate, features, counts, precision, row_mask)
             accepted = candidate_objective >= objective
             if bool(accepted.all()):
                 break
             size = torch.where(accepted, size, 0.5 * size)
         weights = torch.where(accepted[:, None, None], weights + size[:, None, None] * step_full, weights)
         objective = torch.where(accepted, candidate_objective, objective)
+        log_probs = torch.where(accepted[:, None, None], candidate_log_probs, log_probs)
     return SoftmaxFit(weights, objective, iteration, converged)
 
 
