@@ -18,7 +18,7 @@ from .dynamics import LinearGaussianDynamics
 from .features import FeatureFunction, TransitionFeatures, resolve_features
 from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import SoftmaxTransitions
-from .wrench_observation import WrenchObservation
+from .wrench_observation import WrenchObservation, contact_coordinates
 
 
 @dataclass(frozen=True)
@@ -212,9 +212,10 @@ class InputDrivenARHMM(nn.Module):
         mask = data.mask
         contact = self.init == "contact" or (self.init == "auto" and self.wrench_observation)
         if contact:
-            observation = next(c for c in self.emissions if isinstance(c, WrenchObservation)) if self.wrench_observation else None
-            scales = WrenchObservation(1, self.dynamics.wrench_dim, 0.0, self.dtype) if observation is None else observation
-            return scales.contact_coordinates(data.wrench[mask])[0]
+            observation = next((c for c in self.emissions if isinstance(c, WrenchObservation)), None)
+            if observation is not None:
+                return observation.contact_coordinates(data.wrench[mask])[0]
+            return contact_coordinates(data.wrench[mask])[0]
         points = torch.cat([data.increment[mask], data.wrench[mask]], -1)
         return (points - points.mean(0)) / points.std(0).clamp_min(torch.finfo(points.dtype).tiny)
 

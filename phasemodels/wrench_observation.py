@@ -23,6 +23,23 @@ from torch import Tensor, nn
 from inference import linear_gaussian_log_prior, weighted_linear_regression
 
 
+def contact_coordinates(wrench: Tensor, force_scale: float = 1.0, torque_scale: float = 0.1) -> tuple[Tensor, Tensor]:
+    """``c(w) (..., w)`` and ``log |det dc/dw| (...)``: force and torque each keep their
+    direction while their magnitude ``r`` becomes ``s log(1 + r / s)`` (scale ``s``)."""
+    parts, log_jacobian = [], torch.zeros_like(wrench[..., 0])
+    for start, scale in ((0, force_scale), (3, torque_scale)):
+        vector = wrench[..., start : start + 3]
+        if vector.shape[-1] == 0:
+            continue
+        magnitude = torch.linalg.vector_norm(vector, dim=-1, keepdim=True)
+        compressed = scale * torch.log1p(magnitude / scale)
+        tiny = torch.finfo(wrench.dtype).tiny
+        ratio = torch.where(magnitude > 0, compressed / magnitude.clamp_min(tiny), torch.ones_like(magnitude))
+        parts.append(vector * ratio)
+        log_jacobian = log_jacobian - torch.log1p(magnitude / scale)[..., 0] + (vector.shape[-1] - 1) * ratio.log()[..., 0]
+    return torch.cat(parts, -1), log_jacobian
+
+
 class WrenchObservation(nn.Module):
     """Per-phase wrench mean and covariance with a closed-form MAP M-step.
 
@@ -55,19 +72,8 @@ class WrenchObservation(nn.Module):
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
     def contact_coordinates(self, wrench: Tensor) -> tuple[Tensor, Tensor]:
-        """``c(w) (..., w)`` and the log-Jacobian ``log |det dc/dw| (...)``."""
-        parts, log_jacobian = [], torch.zeros_like(wrench[..., 0])
-        for start, scale in ((0, self.force_scale), (3, self.torque_scale)):
-            vector = wrench[..., start : start + 3]
-            if vector.shape[-1] == 0:
-                continue
-            magnitude = torch.linalg.vector_norm(vector, dim=-1, keepdim=True)
-            compressed = scale * torch.log1p(magnitude / scale)
-            ratio = torch.where(magnitude > 0, compressed / magnitude.clamp_min(torch.finfo(wrench.dtype).tiny), torch.ones_like(magnitude))
-            parts.append(vector * ratio)
-            dim = vector.shape[-1]
-            log_jacobian = log_jacobian - torch.log1p(magnitude / scale)[..., 0] + (dim - 1) * ratio.log()[..., 0]
-        return torch.cat(parts, -1), log_jacobian
+        """``c(w) (..., w)`` and the log-Jacobian ``log |det dc/dw| (...)`` at this component's scales."""
+        return contact_coordinates(wrench, self.force_scale, self.torque_scale)
 
     def set_prior(self, data) -> None:
         """Scale the covariance floor to the contact coordinates of the valid steps of ``data``."""
