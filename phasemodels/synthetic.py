@@ -13,7 +13,6 @@ import numpy as np
 import torch
 
 from .demonstration import Demonstration
-from .metrics import best_permutation_accuracy  # noqa: F401  (re-exported for the examples)
 from .model import InputDrivenARHMM
 
 FORCE_STEP = 5.0  # N between the force levels of consecutive phases

@@ -184,7 +184,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     import inference
     from phasemodels.modelfile import fit_summary, save_model
-    from phasemodels.synthetic import best_permutation_accuracy
+    from phasemodels.metrics import best_permutation_accuracy
 
     from robot.report import force_figure, path_figure, phase_figure, write_summary
     from robot.sequencer import Sequencer

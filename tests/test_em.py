@@ -11,7 +11,8 @@ import torch
 import inference
 import phasemodels as pm
 from inference import ConvergenceWarning
-from phasemodels.synthetic import best_permutation_accuracy, reference_model, sample_demonstrations
+from phasemodels.metrics import best_permutation_accuracy
+from phasemodels.synthetic import reference_model, sample_demonstrations
 
 
 @pytest.fixture(scope="module")
