@@ -13,7 +13,6 @@ Exit status: 0 when the run reached the task's goal, 1 when it ended without
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -102,15 +101,10 @@ def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_reproduce(args: argparse.Namespace) -> int:
-    """Reproduce a task with a model file's phases and primitives; write the run log."""
-    try:
-        return _reproduce(args)
-    except (ValueError, OSError) as error:
-        print(f"phasemodels reproduce: error: {' '.join(str(error).split())}", file=sys.stderr)
-        return 2
+    """Reproduce a task with a model file's phases and primitives; write the run log.
 
-
-def _reproduce(args: argparse.Namespace) -> int:
+    Bad input raises :class:`CommandError`; the command line reports it with exit status 2.
+    """
     from phasemodels.modelfile import load_model
 
     import robot.sim
@@ -171,15 +165,10 @@ DEMO_FILES = ("model.safetensors", "summary.md", "phases.png", "paths.png", "for
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    """The whole pipeline on the simulated valley: demonstrate, choose K, fit, learn, reproduce, report."""
-    try:
-        return _demo(args)
-    except (ValueError, OSError) as error:
-        print(f"phasemodels demo: error: {' '.join(str(error).split())}", file=sys.stderr)
-        return 2
+    """The whole pipeline on the simulated valley: demonstrate, choose K, fit, learn, reproduce, report.
 
-
-def _demo(args: argparse.Namespace) -> int:
+    Bad input raises :class:`CommandError`; the command line reports it with exit status 2.
+    """
     import torch
 
     import inference

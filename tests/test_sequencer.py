@@ -12,6 +12,7 @@ import phasemodels as pm
 import robot
 from phasemodels.io import load_demonstration
 from phasemodels.modelfile import save_model
+from phasemodels import cli
 from robot.commands import add_reproduce_arguments, attach_primitives, run_reproduce
 from robot.fast_filter import FastPhaseFilter
 from robot.sequencer import PhaseDecider
@@ -191,7 +192,7 @@ def test_reproduce_command_rejects_bad_input(model_files, tmp_path, capsys, prob
     out = tmp_path / "run.csv"
     if problem == "existing output":
         out.write_text("keep me")
-    status = run_reproduce(reproduce_args(str(path), "--task", task, "--out", str(out)))
+    status = cli.main(["reproduce", str(path), "--task", task, "--out", str(out)])
     error = capsys.readouterr().err
     assert status == 2 and error.count("\n") == 1 and error.startswith("phasemodels reproduce: error:")
     assert out.read_text() == "keep me" if problem == "existing output" else not out.exists()
