@@ -71,7 +71,8 @@ def test_bad_jobs_are_rejected_with_their_index():
 
 def test_ray_runs_the_jobs(tmp_path):
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=1)
+    # Ray workers unpickle the job function by module name: let them import this test module.
+    ray.init(num_cpus=1, runtime_env={"env_vars": {"PYTHONPATH": str(Path(__file__).parent)}})
     try:
         jobs = [{"x": x, "log": str(tmp_path / "calls.txt")} for x in range(3)]
         results = run_jobs(noisy_square, jobs, tmp_path / "results", ray_address="local")
