@@ -2,7 +2,9 @@
 
 Prints JSON: seconds per EM iteration (E-step + M-step, after initialisation) and
 the final log-likelihood per step for 50 demonstrations x 20,000 steps (10^6
-steps, m = 3, 3 force channels) at K = 3, 6 and 10; the forward-backward
+steps, m = 3, 3 force channels) at K = 3, 6 and 10, split into potentials,
+smoother and M-step, and at K = 3 the same iteration in plain torch (the code
+other devices and autograd run) as the baseline; the forward-backward
 throughput (steps x K^2 per second) at T = 10^6; and, with --robustness, for
 5 seeds of the 10^6-step K = 3 data, whether every phase is found and the frame
 accuracy after the best label permutation.
@@ -19,18 +21,25 @@ import torch
 
 import inference
 import phasemodels as pm
+from inference.dispatch import torch_only
 from phasemodels.metrics import best_permutation_accuracy
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
 
-def seconds_per_iteration(model, data, iterations=3):
-    times = []
+def seconds_per_iteration(model, data, iterations=3, method="auto"):
+    """Median seconds of one EM iteration, and of its parts, over ``iterations``."""
+    parts = {"potentials": [], "smoother": [], "m_step": [], "total": []}
     for _ in range(iterations):
         start = time.perf_counter()
-        posterior = inference.forward_backward(model.potentials(data))
+        potentials = model.potentials(data)
+        smoothed = time.perf_counter()
+        posterior = inference.forward_backward(potentials, method=method)
+        updated = time.perf_counter()
         model.m_step(data, posterior)
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+        stop = time.perf_counter()
+        for name, seconds in zip(parts, (smoothed - start, updated - smoothed, stop - updated, stop - start)):
+            parts[name].append(seconds)
+    return {name: round(float(np.median(values)), 4) for name, values in parts.items()}
 
 
 def main() -> None:
@@ -47,8 +56,16 @@ def main() -> None:
         model = pm.InputDrivenARHMM(k)
         data = model.prepare(demos)
         model.initialize(data, torch.Generator().manual_seed(0))
-        entry = {"seconds_per_iteration": seconds_per_iteration(model, data)}
+        timing = seconds_per_iteration(model, data)
+        entry = {"seconds_per_iteration": timing.pop("total"), "parts": timing}
         if k == 3:
+            # The same iteration in plain torch (the code other devices and autograd run).
+            state = {name: value.clone() for name, value in model.state_dict().items()}
+            with torch_only():
+                baseline = seconds_per_iteration(model, data, iterations=1, method="scan")
+            model.load_state_dict(state)
+            entry["torch_seconds_per_iteration"] = baseline["total"]
+            entry["speedup_over_torch"] = round(baseline["total"] / entry["seconds_per_iteration"], 2)
             start = time.perf_counter()
             result = inference.fit_em(model, demos, restarts=1, seed=0, progress=False)
             entry.update(fit_seconds=round(time.perf_counter() - start, 2), iterations=result.num_iterations,

@@ -12,8 +12,14 @@ from .queries import filtered, posterior, viterbi
 from .potentials import Filtered, HMMPotentials, Posterior
 from .runner import job_hash, run_jobs
 from .selection import SelectionResult, select_phases
-from .regression import LinearGaussianFit, linear_gaussian_log_prior, weighted_linear_regression
-from .softmax_regression import SoftmaxFit, fit_softmax_regression, masked_log_softmax, softmax_objective
+from .regression import LinearGaussianFit, linear_gaussian_log_prior, weighted_linear_regression, whitened_residual_log_density
+from .softmax_regression import (
+    SoftmaxFit,
+    fit_softmax_regression,
+    masked_log_softmax,
+    softmax_log_probabilities,
+    softmax_objective,
+)
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
 
 __all__ = [
@@ -47,9 +53,11 @@ __all__ = [
     "reseed_dead_phases",
     "run_jobs",
     "select_phases",
+    "softmax_log_probabilities",
     "softmax_objective",
     "viterbi",
     "weighted_linear_regression",
+    "whitened_residual_log_density",
 ]
 
 

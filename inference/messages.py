@@ -126,51 +126,32 @@ def most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
 
 
 def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
-    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
+    log_initial, log_transition, log_likelihood, mask = (p.detach().contiguous() for p in potentials[:4])
     if log_likelihood.device.type != "cpu" or log_likelihood.dtype != torch.float64:
         raise ValueError("the kernel smoother needs float64 tensors on the CPU; use method='scan'")
-    transition_shift = _safe_amax(log_transition, (-2, -1))
+    from .kernels import scaled_forward_backward, use_torch_threads
+
     # Probability space drops a state whose relative probability underflows. That is
     # harmless while every transition has probability above e^-700 relative to its
     # step's largest, since the state is then refilled from the dominant one at a
     # cost no larger than that; with structural zeros (ordered phases) it is not, so
-    # such chains, and any whose normaliser underflows, are done in log space.
-    sparse = ((log_transition - transition_shift[..., None, None]) < -700).flatten(2).any(-1)
-    exact = (sparse & mask[:, 1:]).any(-1)
+    # the kernel marks such chains, and any whose normaliser underflows, for log space.
     gamma = torch.zeros_like(log_likelihood)
     xi = torch.zeros_like(log_transition)
     total = torch.empty_like(log_initial[:, 0])
-    dense = (~exact).nonzero().squeeze(-1)
-    if dense.numel():
-        subset = (log_initial, log_transition, log_likelihood, mask, transition_shift)
-        if dense.numel() < exact.numel():
-            subset = tuple(x[dense] for x in subset)
-        result = _scaled_kernel(*subset)
-        gamma[dense], xi[dense], total[dense] = result
-        exact[dense] = torch.isnan(result[2])
+    transition = torch.exp(log_transition)  # vectorised; normalised transitions cannot overflow
+    use_torch_threads()
+    scaled_forward_backward(
+        log_initial.numpy(), transition.numpy(), log_likelihood.numpy(), mask.sum(-1).numpy(),
+        gamma.numpy(), xi.numpy(), total.numpy(),
+    )
+    exact = torch.isnan(total)
     if exact.any():
         index = exact.nonzero().squeeze(-1)
         subset = HMMPotentials(log_initial[index], log_transition[index], log_likelihood[index], mask[index])
         rescue = _scan_forward_backward(subset)
         gamma[index], xi[index], total[index] = rescue.gamma, rescue.xi, rescue.log_likelihood
     return Posterior(total, gamma, xi, mask)
-
-
-def _scaled_kernel(log_initial, log_transition, log_likelihood, mask, transition_shift):
-    """The compiled scaled recursion; ``log marginal likelihood`` is NaN where it underflowed."""
-    from .kernels import scaled_forward_backward
-
-    initial_shift = _safe_amax(log_initial, (-1,))
-    likelihood_shift = _safe_amax(log_likelihood, (-1,))
-    initial = (log_initial - initial_shift[..., None]).exp().numpy()
-    transition = (log_transition - transition_shift[..., None, None]).exp().contiguous().numpy()
-    likelihood = (log_likelihood - likelihood_shift[..., None]).exp().contiguous().numpy()
-    gamma = torch.zeros_like(log_likelihood)
-    xi = torch.zeros_like(log_transition)
-    log_scale = torch.empty_like(log_initial[:, 0])
-    scaled_forward_backward(initial, transition, likelihood, mask.sum(-1).numpy(), gamma.numpy(), xi.numpy(), log_scale.numpy())
-    total = log_scale + initial_shift + (likelihood_shift * mask).sum(-1) + (transition_shift * mask[:, 1:]).sum(-1)
-    return gamma, xi, total
 
 
 def _scan_forward_backward(potentials: HMMPotentials) -> Posterior:

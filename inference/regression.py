@@ -17,6 +17,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from .dispatch import use_compiled
+
+# Second moments accumulate over at most this many samples at a time (memory bound).
+_CHUNK = 1 << 16
+
 
 class LinearGaussianFit(NamedTuple):
     """Result of :func:`weighted_linear_regression`.
@@ -47,27 +52,63 @@ def weighted_linear_regression(
         scale: ``(m, m)`` positive-definite inverse-Wishart scale (covariance floor times weight).
     """
     dtype = inputs.dtype
-    total = weights.sum(-1)
+    num_inputs = inputs.shape[1]
+    # Centre globally first so that the per-component sums below do not cancel.
+    x_shift, y_shift = inputs.mean(0), targets.mean(0)
+    stacked = torch.cat([inputs - x_shift, inputs.new_ones(inputs.shape[0], 1), targets - y_shift], -1)
+    moments = _weighted_second_moments(stacked, weights)  # (K, q, q)
+    total = moments[:, num_inputs, num_inputs]
     safe_total = total.clamp_min(torch.finfo(dtype).tiny)
-    # Centre globally first so that the per-component sums do not cancel.
-    x = inputs - inputs.mean(0)
-    y = targets - targets.mean(0)
-    x_mean = (weights @ x) / safe_total[:, None]
-    y_mean = (weights @ y) / safe_total[:, None]
-    centred_x = x[None] - x_mean[:, None, :]  # (K, n, p); centring per component keeps the scatter PSD
-    weighted_x = weights[:, :, None] * centred_x
-    sxx = weighted_x.transpose(1, 2) @ centred_x
-    syx = (weighted_x.transpose(1, 2) @ (y[None] - y_mean[:, None, :])).transpose(1, 2)
+    sums = moments[:, num_inputs]  # (K, q): weighted sums of every column
+    means = sums / safe_total[:, None]
+    # Scatter about each component's own mean; it stays positive semi-definite.
+    scatter = moments - sums[:, :, None] * means[:, None, :]
+    x_cols, y_cols = slice(0, num_inputs), slice(num_inputs + 1, None)
+    sxx, syx, syy = scatter[:, x_cols, x_cols], scatter[:, y_cols, x_cols], scatter[:, y_cols, y_cols]
     factor = torch.linalg.cholesky(sxx + torch.diag(precision))
     coefficients = torch.cholesky_solve(syx.transpose(1, 2), factor).transpose(1, 2)
-    intercepts_centred = y_mean - torch.einsum("kmp,kp->km", coefficients, x_mean)
-    residuals = y[None] - torch.einsum("kmp,np->knm", coefficients, x) - intercepts_centred[:, None, :]
-    scatter = (weights[:, :, None] * residuals).transpose(1, 2) @ residuals
-    penalty = torch.einsum("kmp,p,kqp->kmq", coefficients, precision, coefficients)
-    covariances = (scatter + penalty + scale) / safe_total[:, None, None]
+    # At the MAP coefficients, residual scatter plus the prior's C P C^T is Syy - C Sxy.
+    covariances = (syy - coefficients @ syx.transpose(1, 2) + scale) / safe_total[:, None, None]
     covariances = 0.5 * (covariances + covariances.transpose(1, 2))
-    intercepts = intercepts_centred + targets.mean(0) - torch.einsum("kmp,p->km", coefficients, inputs.mean(0))
+    x_mean, y_mean = means[:, x_cols], means[:, y_cols]
+    intercepts = y_mean + y_shift - torch.einsum("kmp,kp->km", coefficients, x_mean + x_shift)
     return LinearGaussianFit(coefficients, intercepts, covariances, total)
+
+
+def _weighted_second_moments(columns: Tensor, weights: Tensor) -> Tensor:
+    """``(K, q, q)`` sum_n w_kn z_n z_n^T of ``columns (n, q)``, in chunks of samples (memory bound)."""
+    moments = columns.new_zeros(weights.shape[0], columns.shape[1], columns.shape[1])
+    for start in range(0, columns.shape[0], _CHUNK):
+        block = columns[start : start + _CHUNK]
+        moments += (weights[:, start : start + _CHUNK, None] * block).transpose(1, 2) @ block
+    return moments
+
+
+def whitened_residual_log_density(
+    regressors: Tensor, inputs: Tensor, targets: Tensor, whitening: Tensor, constant: Tensor
+) -> Tensor:
+    """``(N, T, K)`` ``constant_k - |G_k z|^2 / 2`` for ``z = [regressors, inputs, 1, targets]``.
+
+    With ``G_k = L_k^{-1} [-C_k, I]`` (L_k the Cholesky factor of the residual covariance)
+    and ``constant_k = -log|L_k| - m/2 log 2 pi`` this is the log density of every
+    step under every component of a linear-Gaussian regression. Differentiable; float64
+    CPU tensors outside autograd take a compiled kernel that never stacks the columns.
+
+    Args:
+        regressors: ``(N, T, a)``; inputs: ``(N, T, b)``; targets: ``(N, T, m)``.
+        whitening: ``(K, r, a + b + 1 + m)``; constant: ``(K,)``.
+    """
+    if use_compiled(regressors, inputs, targets, whitening, constant):
+        from .kernels import use_torch_threads, whitened_residual_log_density as kernel
+
+        out = regressors.new_empty(*regressors.shape[:2], whitening.shape[0])
+        use_torch_threads()
+        kernel(regressors.numpy(), inputs.numpy(), targets.numpy(), whitening.contiguous().numpy(), constant.contiguous().numpy(), out.numpy())
+        return out
+    columns = torch.cat([regressors, inputs, regressors.new_ones(*regressors.shape[:-1], 1), targets], -1)
+    whitened = columns @ whitening.reshape(-1, whitening.shape[-1]).T
+    squares = whitened.square().reshape(*whitened.shape[:-1], whitening.shape[0], whitening.shape[1]).sum(-1)
+    return constant - 0.5 * squares
 
 
 def linear_gaussian_log_prior(coefficients: Tensor, covariances: Tensor, precision: Tensor, scale: Tensor) -> Tensor:

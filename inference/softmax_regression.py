@@ -15,8 +15,12 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from .dispatch import use_compiled
+
 # Rows of the Hessian accumulate over at most this many samples at a time (memory bound).
 _CHUNK = 1 << 16
+# The compiled Newton statistics are summed over this many chunks of samples (one per task).
+_KERNEL_CHUNKS = 16
 
 
 class SoftmaxFit(NamedTuple):
@@ -39,25 +43,56 @@ def softmax_objective(
     weights: Tensor, features: Tensor, counts: Tensor, precision: Tensor, allowed: Tensor | None = None
 ) -> Tensor:
     """``(R,)`` penalised expected log-likelihood of each row (classes outside ``allowed`` have probability 0)."""
-    return _objective(weights, features, counts, precision, allowed)[0]
-
-
-def _objective(weights, features, counts, precision, allowed) -> tuple[Tensor, Tensor]:
-    """The objective and the ``(R, n, K)`` log-probabilities it was computed from."""
-    if allowed is not None and bool(allowed.all()):
-        allowed = None
-    log_probs = masked_log_softmax(torch.einsum("rkd,nd->rnk", weights, features), allowed)
+    log_probs = softmax_log_probabilities(features, weights, allowed).transpose(0, 1)
     terms = counts * log_probs
     if allowed is not None:  # structural zeros: 0 * -inf is 0 here
         terms = torch.where(counts > 0, terms, torch.zeros_like(terms))
-    return terms.sum((-2, -1)) - 0.5 * (precision * weights.square()).sum((-2, -1)), log_probs
+    return terms.sum((-2, -1)) - 0.5 * (precision * weights.square()).sum((-2, -1))
+
+
+def softmax_log_probabilities(features: Tensor, weights: Tensor, allowed: Tensor | None = None) -> Tensor:
+    """``(n, R, K)`` log softmax_k(W_r phi_n) of ``features (n, D)`` and ``weights (R, K, D)``.
+
+    ``allowed (R, K)`` marks the classes each row can reach (default: all); the others
+    get -inf. Differentiable; float64 CPU tensors that need no gradient take a compiled
+    kernel, since torch's softmax over a handful of classes is slow.
+    """
+    if use_compiled(features, weights):
+        return _compiled_log_probabilities(features, weights, allowed)
+    return masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
 
 
 def masked_log_softmax(logits: Tensor, allowed: Tensor | None) -> Tensor:
     """Log-softmax over the last dimension with structural zeros where ``allowed`` (broadcast) is False."""
-    if allowed is None:
+    if allowed is None or bool(allowed.all()):
         return torch.log_softmax(logits, -1)
     return torch.log_softmax(logits.masked_fill(~allowed, -torch.inf), -1)
+
+
+def _compiled_softmax(features: Tensor, weights: Tensor, allowed: Tensor | None) -> tuple[Tensor, Tensor]:
+    """``(n, R, K)`` log-probabilities and probabilities by the compiled kernels.
+
+    The exponentials are taken by torch (vectorised) between two compiled passes.
+    """
+    from .kernels import normalise_softmax, shifted_logits, use_torch_threads
+
+    offsets = weights.new_zeros(weights.shape[:2])
+    if allowed is not None:
+        offsets = offsets.masked_fill(~allowed, -torch.inf)
+    log_probs = features.new_empty(features.shape[0], *weights.shape[:2])
+    use_torch_threads()
+    shifted_logits(features.contiguous().numpy(), weights.contiguous().numpy(), offsets.numpy(), log_probs.numpy())
+    probs = torch.exp(log_probs)
+    normalise_softmax(log_probs.numpy(), probs.numpy())
+    return log_probs, probs
+
+
+def _compiled_log_probabilities(features: Tensor, weights: Tensor, allowed: Tensor | None) -> Tensor:
+    """:func:`_compiled_softmax`'s log-probabilities, computed in chunks of samples that stay in cache."""
+    out = features.new_empty(features.shape[0], *weights.shape[:2])
+    for start in range(0, features.shape[0], _CHUNK):
+        out[start : start + _CHUNK] = _compiled_softmax(features[start : start + _CHUNK], weights, allowed)[0]
+    return out
 
 
 def fit_softmax_regression(
@@ -90,22 +125,25 @@ def fit_softmax_regression(
     rows = torch.arange(num_rows, device=features.device)
     free = allowed.clone()
     free[rows, reference] = False
-    row_mask = allowed[:, None, :]
+    counts = counts.transpose(0, 1)  # (n, R, K): one sample's counts together
     weights = initial_weights * free[..., None]
-    objective, log_probs = _objective(weights, features, counts, precision, row_mask)
-    totals = counts.sum(-1)  # (R, n)
     free_flat = free[..., None].expand(-1, -1, dim).reshape(num_rows, -1)
+    # Fixed entries get an identity block in the Hessian, so their step is exactly zero.
+    fixed = ~free_flat
+    fixed_block = fixed[:, :, None] | fixed[:, None, :]
+    fixed_diagonal = torch.diag_embed(fixed.to(weights.dtype))
+
+    def statistics(at: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        objective, gradient, hessian = _newton_statistics(at, features, counts, allowed, free)
+        objective = objective - 0.5 * (precision * at.square()).sum((-2, -1))
+        gradient = (gradient - precision * at).reshape(num_rows, -1) * free_flat
+        hessian = hessian + torch.diag(precision.repeat(num_classes))
+        return objective, gradient, hessian.masked_fill(fixed_block, 0.0) + fixed_diagonal
+
+    objective, gradient, hessian = statistics(weights)
     converged = False
     iteration = 0
     for iteration in range(1, max_iter + 1):
-        probs = log_probs.exp()
-        residual = counts - totals[..., None] * probs
-        gradient = (torch.einsum("rnk,nd->rkd", residual, features) - precision * weights).reshape(num_rows, -1)
-        gradient = gradient * free_flat
-        hessian = _negative_hessian(features, probs, totals, precision)
-        # Fixed entries get an identity block, so their step is exactly zero.
-        fixed = ~free_flat
-        hessian = hessian.masked_fill(fixed[:, :, None] | fixed[:, None, :], 0.0) + torch.diag_embed(fixed.to(hessian.dtype))
         step = torch.cholesky_solve(gradient[..., None], torch.linalg.cholesky(hessian)).squeeze(-1)
         decrement = (gradient * step).sum(-1)
         if bool((decrement <= tol * (1 + objective.abs())).all()):
@@ -113,34 +151,99 @@ def fit_softmax_regression(
             break
         step_full = step.reshape(num_rows, num_classes, dim)
         size = torch.ones(num_rows, dtype=weights.dtype, device=weights.device)
-        accepted = torch.zeros(num_rows, dtype=torch.bool, device=weights.device)
-        candidate_objective, candidate_log_probs = objective, log_probs
         for _ in range(40):
             candidate = weights + size[:, None, None] * step_full
-            candidate_objective, candidate_log_probs = _objective(candidate, features, counts, precision, row_mask)
-            accepted = candidate_objective >= objective
+            new_objective, new_gradient, new_hessian = statistics(candidate)
+            accepted = new_objective >= objective
             if bool(accepted.all()):
                 break
             size = torch.where(accepted, size, 0.5 * size)
-        weights = torch.where(accepted[:, None, None], weights + size[:, None, None] * step_full, weights)
-        objective = torch.where(accepted, candidate_objective, objective)
-        log_probs = torch.where(accepted[:, None, None], candidate_log_probs, log_probs)
+        weights = torch.where(accepted[:, None, None], candidate, weights)
+        objective = torch.where(accepted, new_objective, objective)
+        gradient = torch.where(accepted[:, None], new_gradient, gradient)
+        hessian = torch.where(accepted[:, None, None], new_hessian, hessian)
     return SoftmaxFit(weights, objective, iteration, converged)
 
 
-def _negative_hessian(features: Tensor, probs: Tensor, totals: Tensor, precision: Tensor) -> Tensor:
-    """``(R, K*D, K*D)`` negative Hessian of the objective, accumulated in chunks of samples."""
-    num_rows, num_samples, num_classes = probs.shape
+def _newton_statistics(weights: Tensor, features: Tensor, counts: Tensor, allowed: Tensor, free: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Expected log-likelihood ``(R,)``, its gradient ``(R, K, D)`` and negative Hessian ``(R, K*D, K*D)``.
+
+    ``counts`` is ``(n, R, K)``. Unpenalised; Hessian entries of classes that are not
+    ``free`` are meaningless (the caller masks them).
+    """
+    num_rows, num_classes, dim = weights.shape
+    if use_compiled(features, weights, counts):
+        return _compiled_newton_statistics(weights, features, counts, allowed, free)
+    log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
+    terms = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs))
+    probs = log_probs.exp()
+    totals = counts.sum(-1)  # (n, R)
+    gradient = torch.einsum("nrk,nd->rkd", counts - totals[..., None] * probs, features)
+    return terms.sum((0, 2)), gradient, _negative_hessian(features, probs, totals)
+
+
+def _compiled_newton_statistics(weights, features, counts, allowed, free) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_newton_statistics` by the compiled kernels, in chunks of samples that stay in cache.
+
+    Per chunk, the kernels give the per-sample residuals and curvatures; the gradient
+    and the pair blocks of the Hessian are then matrix products with phi and phi phi^T.
+    """
+    from .kernels import softmax_newton_terms
+
+    num_rows, num_classes, dim = weights.shape
+    pairs = torch.triu_indices(num_classes, num_classes).T.contiguous()
+    objective = features.new_zeros(_KERNEL_CHUNKS, num_rows)
+    gradient = features.new_zeros(num_rows * num_classes, dim)
+    moments = features.new_zeros(num_rows * pairs.shape[0], dim * (dim + 1) // 2)
+    free_np, pairs_np = free.to(features.dtype).numpy(), pairs.numpy()
+    for start in range(0, features.shape[0], _CHUNK):
+        phi, chunk_counts = features[start : start + _CHUNK], counts[start : start + _CHUNK]
+        log_probs, probs = _compiled_softmax(phi, weights, allowed)
+        residual = torch.empty_like(probs)
+        curvature = phi.new_empty(phi.shape[0], num_rows, pairs.shape[0])
+        softmax_newton_terms(
+            log_probs.numpy(), probs.numpy(), chunk_counts.numpy(), free_np, pairs_np,
+            objective.numpy(), residual.numpy(), curvature.numpy(),
+        )
+        gradient += residual.reshape(phi.shape[0], -1).T @ phi
+        moments += curvature.reshape(phi.shape[0], -1).T @ _feature_products(phi)
+    moments = moments.reshape(num_rows, pairs.shape[0], -1)
+    return objective.sum(0), gradient.reshape(num_rows, num_classes, dim), _hessian_from_pair_moments(moments, num_classes, dim)
+
+
+def _feature_products(features: Tensor) -> Tensor:
+    """``(n, D(D+1)/2)`` products phi_d phi_d2 for d <= d2 (in ``torch.triu_indices`` order)."""
+    return torch.cat([features[:, d:] * features[:, d : d + 1] for d in range(features.shape[1])], -1)
+
+
+def _hessian_from_pair_moments(moments: Tensor, num_classes: int, dim: int) -> Tensor:
+    """``(R, K*D, K*D)`` negative Hessian from ``moments (R, P, Q)``, one per class pair j <= j2 and d <= d2.
+
+    Block (j, j2) is sum_n curvature_n(j, j2) phi_n phi_n^T: symmetric, and equal to block (j2, j).
+    """
+    def upper_index(size: int) -> Tensor:
+        index = torch.zeros(size, size, dtype=torch.long, device=moments.device)
+        first, second = torch.triu_indices(size, size, device=moments.device)
+        index[first, second] = torch.arange(first.numel(), device=moments.device)
+        return torch.maximum(index, index.T)
+
+    pair, feature = upper_index(num_classes), upper_index(dim)
+    blocks = moments[:, pair[:, None, :, None], feature[None, :, None, :]]  # (R, K, D, K, D)
+    return blocks.reshape(moments.shape[0], num_classes * dim, num_classes * dim)
+
+
+def _negative_hessian(features: Tensor, probs: Tensor, totals: Tensor) -> Tensor:
+    """``(R, K*D, K*D)`` unpenalised negative Hessian from ``probs (n, R, K)``, in chunks of samples."""
+    num_samples, num_rows, num_classes = probs.shape
     dim = features.shape[1]
     accumulated = torch.zeros(num_rows, num_classes * num_classes, dim * dim, dtype=features.dtype, device=features.device)
     for start in range(0, num_samples, _CHUNK):
         stop = min(start + _CHUNK, num_samples)
-        p = probs[:, start:stop]
+        p = probs[start:stop].transpose(0, 1)
         curvature = torch.diag_embed(p) - p[..., :, None] * p[..., None, :]
-        curvature = (totals[:, start:stop, None, None] * curvature).reshape(num_rows, stop - start, -1)
+        curvature = (totals[start:stop].T[..., None, None] * curvature).reshape(num_rows, stop - start, -1)
         phi = features[start:stop]
         outer = (phi[:, :, None] * phi[:, None, :]).reshape(stop - start, -1)
         accumulated += curvature.transpose(1, 2) @ outer
     hessian = accumulated.reshape(num_rows, num_classes, num_classes, dim, dim).permute(0, 1, 3, 2, 4)
-    hessian = hessian.reshape(num_rows, num_classes * dim, num_classes * dim)
-    return hessian + torch.diag(precision.repeat(num_classes))
+    return hessian.reshape(num_rows, num_classes * dim, num_classes * dim)

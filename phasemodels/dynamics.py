@@ -10,7 +10,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from inference import linear_gaussian_log_prior, weighted_linear_regression
+from inference import linear_gaussian_log_prior, weighted_linear_regression, whitened_residual_log_density
 
 
 def linear_gaussian_log_density(
@@ -24,17 +24,15 @@ def linear_gaussian_log_density(
         scale_tril: ``(K, m, m)`` Cholesky factors of Sigma_k.
         state: ``(N, T, m)`` s_t; wrench: ``(N, T, w)`` w_t; increment: ``(N, T, m)`` s_{t+1} - s_t.
     """
-    inputs = torch.cat([wrench, torch.ones_like(wrench[..., :1])], -1)
-    # Predict the increment so that large absolute positions do not cost precision.
-    eye = torch.eye(state.shape[-1], dtype=state.dtype, device=state.device)
-    predicted = torch.einsum("kij,ntj->kint", transition_matrix - eye, state)
-    predicted = predicted + torch.einsum("kij,ntj->kint", input_matrix, inputs)
-    residual = (increment.permute(2, 0, 1)[None] - predicted).flatten(2)  # (K, m, N*T)
-    whitened = torch.linalg.solve_triangular(scale_tril, residual, upper=False)
-    half_log_det = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
-    dim = state.shape[-1]
-    log_density = -0.5 * whitened.square().sum(1) - half_log_det[:, None] - 0.5 * dim * math.log(2 * math.pi)
-    return log_density.reshape(-1, state.shape[0], state.shape[1]).permute(1, 2, 0)
+    num_phases, dim = transition_matrix.shape[0], state.shape[-1]
+    # The whitened residual L_k^{-1} (Delta s - (A_k - I) s - B_k a) is linear in the stacked
+    # columns z = [s, w, 1, Delta s]. Predicting the increment, not s_{t+1}, keeps large
+    # absolute positions from costing precision.
+    eye = torch.eye(dim, dtype=state.dtype, device=state.device)
+    residual_map = torch.cat([eye - transition_matrix, -input_matrix, eye.expand(num_phases, dim, dim)], -1)
+    whitening = torch.linalg.solve_triangular(scale_tril, residual_map, upper=False)  # (K, m, q)
+    constant = -torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1) - 0.5 * dim * math.log(2 * math.pi)
+    return whitened_residual_log_density(state, wrench, increment, whitening, constant)
 
 
 class LinearGaussianDynamics(nn.Module):

@@ -16,12 +16,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from inference import fit_softmax_regression, masked_log_softmax
+from inference import fit_softmax_regression, softmax_log_probabilities
 
 
 def softmax_log_initial(initial_weights: Tensor, features: Tensor) -> Tensor:
     """``(N, K)`` log p(rho_1 | z_1) from ``initial_weights (K, D)`` and ``features (N, D)``."""
-    return torch.log_softmax(features @ initial_weights.T, -1)
+    return softmax_log_probabilities(features, initial_weights[None])[:, 0]
 
 
 def softmax_log_transition(transition_weights: Tensor, features: Tensor, allowed: Tensor | None = None) -> Tensor:
@@ -29,7 +29,8 @@ def softmax_log_transition(transition_weights: Tensor, features: Tensor, allowed
 
     ``allowed (K, K)`` marks the possible transitions (default: all).
     """
-    return masked_log_softmax(torch.einsum("ntd,ijd->ntij", features, transition_weights), allowed)
+    flat = softmax_log_probabilities(features.reshape(-1, features.shape[-1]), transition_weights, allowed)
+    return flat.reshape(*features.shape[:-1], *flat.shape[1:])
 
 
 class SoftmaxTransitions(nn.Module):

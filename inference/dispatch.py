@@ -1,0 +1,33 @@
+"""When the compiled CPU kernels (:mod:`inference.kernels`) replace plain torch code."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Iterator
+
+import torch
+from torch import Tensor
+
+_enabled = True
+
+
+def use_compiled(*tensors: Tensor) -> bool:
+    """Whether the kernels apply: float64 CPU tensors, none of them recorded by autograd.
+
+    Everything else (other devices and dtypes, gradients for SVI) takes the torch
+    code, which computes the same values.
+    """
+    if not _enabled or not all(x.device.type == "cpu" and x.dtype == torch.float64 for x in tensors):
+        return False
+    return not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors))
+
+
+@contextmanager
+def torch_only() -> Iterator[None]:
+    """Run the torch code even where the kernels apply (to compare the two, or to time them)."""
+    global _enabled
+    previous, _enabled = _enabled, False
+    try:
+        yield
+    finally:
+        _enabled = previous

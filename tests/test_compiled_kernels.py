@@ -1,0 +1,89 @@
+"""The compiled CPU kernels give what the torch code they stand in for gives.
+
+Float64 CPU tensors outside autograd take :mod:`inference.kernels`; tensors that
+need gradients take the torch code (which is also what other devices run). Each
+test computes both on the same inputs: with ``requires_grad`` for the torch side.
+"""
+
+import torch
+
+import inference
+from inference.softmax_regression import _newton_statistics
+
+torch.set_default_dtype(torch.float64)
+
+
+def _features(n, d, generator, scale=3.0):
+    return torch.cat([scale * torch.randn(n, d - 1, generator=generator), torch.ones(n, 1)], -1)
+
+
+def test_softmax_log_probabilities_match_torch_with_structural_zeros():
+    generator = torch.Generator().manual_seed(0)
+    features = _features(500, 4, generator)
+    weights = 20 * torch.randn(3, 3, 4, generator=generator)  # logits of order 100: the shift matters
+    allowed = torch.ones(3, 3, dtype=torch.bool).triu()
+    compiled = inference.softmax_log_probabilities(features, weights, allowed)
+    reference = inference.softmax_log_probabilities(features, weights.clone().requires_grad_(), allowed).detach()
+    assert torch.equal(torch.isinf(compiled), ~allowed.expand(500, 3, 3))
+    finite = allowed.expand(500, 3, 3)
+    # Both are exact log-softmax in float64; they differ only in summation order.
+    torch.testing.assert_close(compiled[finite], reference[finite], rtol=0, atol=1e-12)
+
+
+def test_newton_statistics_are_the_autograd_derivatives_of_the_objective():
+    generator = torch.Generator().manual_seed(1)
+    n, rows, classes, dim = 400, 3, 3, 4
+    features = _features(n, dim, generator)
+    allowed = torch.ones(rows, classes, dtype=torch.bool).triu()
+    counts = torch.rand(n, rows, classes, generator=generator) * allowed
+    counts[:50] = 0.0  # samples that carry no weight in some rows
+    free = allowed.clone()
+    free[torch.arange(rows), torch.arange(rows)] = False
+    weights = 0.3 * torch.randn(rows, classes, dim, generator=generator) * free[..., None]
+    objective, gradient, hessian = _newton_statistics(weights, features, counts, allowed, free)
+
+    def expected_log_likelihood(w):
+        log_probs = inference.softmax_log_probabilities(features, w, allowed)
+        return torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs)).sum()
+
+    at = weights.clone().requires_grad_()
+    value = expected_log_likelihood(at)
+    (autograd_gradient,) = torch.autograd.grad(value, at)
+    autograd_hessian = torch.autograd.functional.hessian(expected_log_likelihood, weights)
+    # Sums of 400 terms of order 1-10 in float64: agreement to 1e-9 is round-off.
+    torch.testing.assert_close(objective.sum(), value.detach(), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(gradient * free[..., None], autograd_gradient * free[..., None], rtol=0, atol=1e-9)
+    flat_free = free[..., None].expand(-1, -1, dim).reshape(rows, -1)
+    for r in range(rows):
+        block = -autograd_hessian[r, :, :, r].reshape(classes * dim, classes * dim)
+        keep = flat_free[r]
+        torch.testing.assert_close(hessian[r][keep][:, keep], block[keep][:, keep], rtol=0, atol=1e-9)
+
+
+def test_whitened_residual_log_density_matches_torch_on_strided_inputs():
+    generator = torch.Generator().manual_seed(2)
+    samples = torch.randn(4, 31, 9, generator=generator)
+    regressors, inputs, targets = samples[:, :-1, :3], samples[:, :-1, 3:6], samples[:, 1:, 6:]  # views, not copies
+    whitening = torch.randn(5, 3, 10, generator=generator)
+    constant = torch.randn(5, generator=generator)
+    compiled = inference.whitened_residual_log_density(regressors, inputs, targets, whitening, constant)
+    reference = inference.whitened_residual_log_density(regressors, inputs, targets, whitening.clone().requires_grad_(), constant)
+    columns = torch.cat([regressors, inputs, torch.ones(4, 30, 1), targets], -1)
+    direct = constant - 0.5 * torch.einsum("kic,ntc->ntki", whitening, columns).square().sum(-1)
+    torch.testing.assert_close(compiled, reference.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(compiled, direct, rtol=1e-12, atol=1e-12)
+
+
+def test_kernel_smoother_is_exact_when_transition_potentials_overflow():
+    generator = torch.Generator().manual_seed(3)
+    log_initial = torch.randn(3, 2, generator=generator)
+    log_transition = 800 + torch.randn(3, 5, 2, 2, generator=generator)  # exp overflows: log space takes over
+    log_transition[0] = torch.randn(5, 2, 2, generator=generator).log_softmax(-1)  # this chain stays compiled
+    log_likelihood = torch.randn(3, 6, 2, generator=generator)
+    mask = torch.ones(3, 6, dtype=torch.bool)
+    potentials = inference.HMMPotentials(log_initial, log_transition, log_likelihood, mask)
+    kernel = inference.forward_backward(potentials, method="kernel")
+    scan = inference.forward_backward(potentials, method="scan")
+    torch.testing.assert_close(kernel.log_likelihood, scan.log_likelihood, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(kernel.gamma, scan.gamma, rtol=0, atol=1e-10)
+    torch.testing.assert_close(kernel.xi, scan.xi, rtol=0, atol=1e-10)
