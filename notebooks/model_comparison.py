@@ -45,6 +45,7 @@ import inference
 from phasemodels import InputDrivenARHMM
 from phasemodels.evaluation import evaluate_segmentation
 from phasemodels.selection import select_phases
+from robot.evaluation import identifiable_options
 from robot.sim import make_scene, simulate_demonstrations
 
 set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
@@ -64,7 +65,7 @@ def model_options(task: str, variant: str) -> dict:
     """Options of the paper's model (none) or of the identifiable variant for ``task``."""
     if variant == "paper":
         return {}
-    return {"wrench_observation": True, "ordered": True, "mirror": "x" if task == "valley" else None}
+    return identifiable_options(task)
 
 
 # %% [markdown]

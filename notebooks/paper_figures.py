@@ -38,6 +38,7 @@ from matplotlib_inline.backend_inline import set_matplotlib_formats
 import inference
 import robot
 from phasemodels import InputDrivenARHMM
+from robot.evaluation import identifiable_options
 from robot.sim import Hose, simulate_demonstrations
 
 set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
@@ -143,7 +144,7 @@ figure
 
 # %%
 hose_demos = simulate_demonstrations("hose", 2, seed=0, speed=SPEED)
-hose_model = InputDrivenARHMM(2, wrench_observation=True, ordered=True)
+hose_model = InputDrivenARHMM(2, **identifiable_options("hose"))
 inference.fit_em(hose_model, hose_demos, restarts=RESTARTS, seed=0)
 primitives = robot.learn_primitives(hose_model, hose_demos)
 run = robot.Sequencer(hose_model, primitives, backend=Hose(seed=1, time_limit=REPRODUCTION_TIME)).run()

@@ -92,6 +92,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}") from None
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
+    return value
+
+
 def _check_output(path: str | os.PathLike, force: bool) -> Path:
     """An output path that may be written: refuse an existing file without ``--force``."""
     path = Path(path)
@@ -155,6 +165,9 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("em", "svi"), default="em")
     parser.add_argument("--wrench-observation", action="store_true",
                         help="model the wrench per phase (contact states become identifiable)")
+    parser.add_argument("--wrench-min-std", type=_non_negative, default=0.0, metavar="STD",
+                        help="with --wrench-observation: smallest spread of each phase's wrench in contact "
+                             "coordinates (0.2: the pressing force varies by about 20%% between demonstrations)")
     parser.add_argument("--mirror", choices=("x", "y", "z"), help="one phase for both sides of a chamfer symmetric about this axis")
     parser.add_argument("--ordered", action="store_true", help="phases only move forward in their order")
     parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
@@ -176,7 +189,8 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--method svi: svi is not available yet")
     demos = _load_demos(args.demos, args)
     fit_options = {"max_iter": args.max_iter}
-    options = {"wrench_observation": args.wrench_observation, "mirror": args.mirror, "ordered": args.ordered}
+    options = {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
+               "mirror": args.mirror, "ordered": args.ordered}
     if args.phases == "auto":
         selection = select_phases(
             demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed,

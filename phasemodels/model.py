@@ -80,6 +80,9 @@ class InputDrivenARHMM(nn.Module):
         ridge: ridge on the standardised dynamics regressors (pseudo-observations).
         covariance_floor: inverse-Wishart floor, relative to the increments' variance.
         wrench_observation: add the phase-dependent Gaussian over the wrench.
+        wrench_min_std: smallest standard deviation of that Gaussian along any direction
+            of the contact coordinates (0: none); 0.2 allows the about 20 % variation of
+            the pressing force between demonstrations (:mod:`phasemodels.wrench_observation`).
         mirror: ``"x"``, ``"y"`` or ``"z"``: reflect each step onto one side of the plane
             through the goal normal to that axis (:mod:`phasemodels.symmetry`).
         ordered: transitions only go forward in the phase order.
@@ -99,6 +102,7 @@ class InputDrivenARHMM(nn.Module):
         ridge: float = 1e-2,
         covariance_floor: float = 1e-6,
         wrench_observation: bool = False,
+        wrench_min_std: float = 0.0,
         mirror: str | None = None,
         ordered: bool = False,
         init: str = "auto",
@@ -112,7 +116,10 @@ class InputDrivenARHMM(nn.Module):
         self.l2, self.ridge, self.covariance_floor, self.dtype = l2, ridge, covariance_floor, dtype
         if init not in ("auto", "motion", "contact"):
             raise ValueError(f"init must be 'auto', 'motion' or 'contact', not {init!r}")
+        if not wrench_min_std >= 0:
+            raise ValueError(f"wrench_min_std must be non-negative, got {wrench_min_std!r}")
         self.wrench_observation, self.mirror, self.ordered, self.init = wrench_observation, mirror, ordered, init
+        self.wrench_min_std = float(wrench_min_std)
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
         self.transitions: SoftmaxTransitions | None = None
@@ -144,7 +151,9 @@ class InputDrivenARHMM(nn.Module):
             feature_dim = probe.shape[-1]
         self.emissions = nn.ModuleList([LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)])
         if self.wrench_observation:
-            self.emissions.append(WrenchObservation(self.n_phases, w, self.covariance_floor, self.dtype))
+            self.emissions.append(
+                WrenchObservation(self.n_phases, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std)
+            )
         self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
         self.register_buffer("goal", torch.zeros(m, dtype=self.dtype))
         if self.mirror is not None:

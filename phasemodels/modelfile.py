@@ -9,7 +9,7 @@ The tensors are the model's ``state_dict`` (plus optional tensors named
      "state_names": ["x", "y", "z"], "wrench_names": ["fx", "fy", "fz"],
      "feature_names": ["fx", "fy", "fz", "1"],
      "hyperparameters": {"l2": 1.0, "ridge": 0.01, "covariance_floor": 1e-06},
-     "options": {"wrench_observation": false, "mirror": null, "ordered": false},
+     "options": {"wrench_observation": true, "wrench_min_std": 0.2, "mirror": null, "ordered": true},
      "dtype": "float64",
      "fit": {"log_likelihood": ..., "converged": true, "iterations": 12, "restarts": 3, "method": "em", ...},
      "extras": {...}, "extra_tensors": ["extras.stiffness", ...]}
@@ -46,8 +46,16 @@ EXTRAS_PREFIX = "extras."
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 SAFETENSORS_DTYPES = {torch.float64: "F64", torch.float32: "F32", torch.bool: "BOOL", torch.int64: "I64", torch.int32: "I32"}
 HYPERPARAMETERS = ("l2", "ridge", "covariance_floor")
-# Constructor options that shape the model (stored when the model has them).
-STRUCTURE_OPTIONS = {"wrench_observation": (bool,), "mirror": (str, type(None)), "ordered": (bool,)}
+# Constructor options that shape the model (stored when the model has them; those in
+# OPTIONAL_DEFAULTS only when they differ from their default, so that older readers read
+# files of models that do not use them).
+STRUCTURE_OPTIONS = {
+    "wrench_observation": (bool,),
+    "wrench_min_std": (int, float),
+    "mirror": (str, type(None)),
+    "ordered": (bool,),
+}
+OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0}
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "fit_summary", "load_model", "save_model"]
 
@@ -77,7 +85,8 @@ class ModelHeader:
         custom_features: whether that function is a user callable (not built in).
         state_names, wrench_names, feature_names: the layout the model was fitted on.
         hyperparameters: ``l2``, ``ridge``, ``covariance_floor``.
-        options: the structural constructor options (``wrench_observation``, ``mirror``, ``ordered``).
+        options: the structural constructor options (``wrench_observation``, ``wrench_min_std``,
+            ``mirror``, ``ordered``).
         dtype: ``"float64"`` or ``"float32"``.
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).
@@ -160,7 +169,11 @@ def save_model(
         "wrench_names": list(model.wrench_names),
         "feature_names": list(model.feature_names),
         "hyperparameters": {name: float(getattr(model, name)) for name in HYPERPARAMETERS},
-        "options": {name: getattr(model, name) for name in STRUCTURE_OPTIONS if hasattr(model, name)},
+        "options": {
+            name: getattr(model, name)
+            for name in STRUCTURE_OPTIONS
+            if hasattr(model, name) and getattr(model, name) != OPTIONAL_DEFAULTS.get(name, object())
+        },
         "dtype": dtype,
         "fit": dict(fit_summary or {}),
         "extras": dict(extras or {}),

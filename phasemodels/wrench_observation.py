@@ -13,6 +13,14 @@ With it the model explains ``p(s_{t+1}, w_t | ...)``: free motion (no force) and
 the contact phases (force along different normals) become distinguishable even
 where one linear dynamics could cover both. The wrench of step t is measured at
 sample t, so this term is available online before the step happens.
+
+An optional spread ``min_std`` bounds every eigenvalue of ``Lambda_k`` from below
+by ``min_std^2``. Near a contact, the radial contact coordinate is about ``f0`` times
+the log of the force magnitude and a tangential one about ``f0`` log(1 + |f| / f0)
+times the direction's angle, so ``min_std = 0.2`` says that a person presses
+about 20 % harder or softer from one demonstration to the next (and tilts the
+force by a few degrees), a spread that one or two demonstrations do not show
+within a phase. The M-step is the exact maximiser under that constraint.
 """
 
 from __future__ import annotations
@@ -44,7 +52,8 @@ class WrenchObservation(nn.Module):
     """Per-phase wrench mean and covariance with a closed-form MAP M-step.
 
     The covariance has the inverse-Wishart floor of :mod:`inference.regression`,
-    ``covariance_floor`` times the mean variance of the wrench over the data.
+    ``covariance_floor`` times the mean variance of the wrench over the data, and
+    its eigenvalues are at least ``min_std ** 2`` (see the module docstring).
     """
 
     observed_early = True
@@ -57,10 +66,13 @@ class WrenchObservation(nn.Module):
         dtype: torch.dtype,
         force_scale: float = 1.0,
         torque_scale: float = 0.1,
+        min_std: float = 0.0,
     ):
         super().__init__()
+        if not min_std >= 0:
+            raise ValueError(f"min_std must be non-negative, got {min_std!r}")
         self.num_phases, self.wrench_dim, self.covariance_floor = num_phases, wrench_dim, covariance_floor
-        self.force_scale, self.torque_scale = force_scale, torque_scale
+        self.force_scale, self.torque_scale, self.min_std = force_scale, torque_scale, float(min_std)
         eye = torch.eye(wrench_dim, dtype=dtype)
         self.register_buffer("mean", torch.zeros(num_phases, wrench_dim, dtype=dtype))
         self.register_buffer("scale_tril", eye.expand(num_phases, wrench_dim, wrench_dim).clone())
@@ -88,12 +100,24 @@ class WrenchObservation(nn.Module):
         return normal.log_prob(coordinates[..., None, :]) + log_jacobian[..., None]
 
     def m_step(self, data, weights: Tensor) -> None:
-        """Weighted mean and (floored) covariance of c(w) from phase ``weights (K, n)``."""
+        """Weighted mean and (floored) covariance of c(w) from phase ``weights (K, n)``.
+
+        With ``min_std`` the eigenvalues of the MAP covariance are raised to
+        ``min_std ** 2``: the objective, ``-W/2 (log|L| + tr(L^-1 S))`` in the covariance
+        L at the optimal mean, depends on L's eigenvalues ``d`` along S's eigenvectors
+        through ``-log d - s / d`` each, whose maximum over ``d >= min_std ** 2`` is
+        ``max(s, min_std ** 2)``.
+        """
         wrench, _ = self.contact_coordinates(data.wrench[data.mask])
         no_inputs = wrench[:, :0]
         fit = weighted_linear_regression(no_inputs, wrench, weights, no_inputs.new_zeros(0), self.prior_scale)
         self.mean = fit.intercepts
-        self.scale_tril = torch.linalg.cholesky(fit.covariances)
+        covariance = fit.covariances
+        if self.min_std > 0:
+            values, vectors = torch.linalg.eigh(covariance)
+            covariance = (vectors * values.clamp_min(self.min_std**2)[..., None, :]) @ vectors.transpose(-1, -2)
+            covariance = 0.5 * (covariance + covariance.transpose(-1, -2))
+        self.scale_tril = torch.linalg.cholesky(covariance)
 
     def log_prior(self) -> Tensor:
         """Log density of the inverse-Wishart floor (up to a constant)."""

@@ -47,6 +47,8 @@ from inference.runner import run_jobs
 from phasemodels import InputDrivenARHMM
 from phasemodels.evaluation import evaluate_segmentation
 
+from .evaluation import identifiable_options
+
 __all__ = [
     "FEATURES",
     "METRICS",
@@ -117,8 +119,8 @@ def ablation_job(
     scene = make_scene(task)
     demos = ablation_demonstrations(task, seed, NUM_TRAINING + num_test, speed)
     train, test = list(demos[:NUM_TRAINING]), list(demos[NUM_TRAINING:])
-    options = {"wrench_observation": True, "ordered": True, "mirror": "x" if task == "valley" else None}
-    fitted = InputDrivenARHMM(scene.num_phases, features, **(options if model == "identifiable" else {}))
+    options = identifiable_options(task) if model == "identifiable" else {}
+    fitted = InputDrivenARHMM(scene.num_phases, features, **options)
     started = time.perf_counter()
     with warnings.catch_warnings():
         # A restart that stops at max_iter is recorded in `converged`, not raised.

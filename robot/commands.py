@@ -19,6 +19,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .evaluation import identifiable_options
+
 __all__ = [
     "DEMO_MODEL_OPTIONS",
     "add_demo_arguments",
@@ -32,8 +34,8 @@ __all__ = [
 TASKS = ("valley", "corner", "hose")
 # Model options for the demo's valley (phasemodels.InputDrivenARHMM): the wrench term
 # and the x-mirror make the left and right plate one phase, 'ordered' keeps the
-# phases in task order.
-DEMO_MODEL_OPTIONS: dict[str, Any] = {"wrench_observation": True, "mirror": "x", "ordered": True}
+# phases in task order (robot.evaluation.identifiable_options).
+DEMO_MODEL_OPTIONS: dict[str, Any] = identifiable_options("valley")
 DEMO_LEARNING_DEMOS, DEMO_EVALUATION_DEMOS, DEMO_RUNS_PER_SIDE = 2, 4, 3
 DEMO_MAX_PHASES, DEMO_RESTARTS, DEMO_MAX_ITER, DEMO_PERTURBATION = 5, 2, 100, 0.02
 

@@ -4,7 +4,9 @@ Trained on two demonstrations (the valley's from both sides), scored on four
 unseen ones drawn with another seed (other starts, speeds, hand stiffness and
 tremor). The thresholds are the ones the project promises: 95 % smoothed and
 90 % filtered frame accuracy, a median detection delay of at most 50 ms, and
-the two plates of the valley as one phase, in every seed.
+the two plates of the valley as one phase, in every seed. The corner needs the
+wrench observation's spread (``wrench_min_std``): a test demonstration that presses
+harder than both training ones is otherwise pushed out of the corner phase.
 """
 
 import pytest
@@ -16,13 +18,7 @@ pytestmark = pytest.mark.slow
 SEEDS = range(5)
 
 
-CORNER_GAP = pytest.mark.xfail(
-    reason="corner, seed 2: 94.8 % smoothed and 90.9 % filtered with the default 5 restarts; the known gap",
-    strict=True,
-)
-
-
-@pytest.mark.parametrize("task", ["valley", pytest.param("corner", marks=CORNER_GAP), "hose"])
+@pytest.mark.parametrize("task", ["valley", "corner", "hose"])
 def test_segmentation_of_unseen_demonstrations(task):
     for seed in SEEDS:
         scores = evaluate_task(task, seed, identifiable_options(task))
