@@ -1,6 +1,7 @@
 """EM speed and robustness on data sampled from a known input-driven AR-HMM.
 
-Prints JSON: seconds per EM iteration (E-step + M-step, after initialisation) and
+Prints JSON: seconds per EM iteration (E-step + M-step, after initialisation, and
+at K = 3 also at convergence) and
 the final log-likelihood per step for 50 demonstrations x 20,000 steps (10^6
 steps, m = 3, 3 force channels) at K = 3, 6 and 10, split into potentials,
 smoother and M-step, and at K = 3 the same iteration in plain torch (the code
@@ -9,7 +10,7 @@ throughput (steps x K^2 per second) at T = 10^6; and, with --robustness, for
 5 seeds of the 10^6-step K = 3 data, whether every phase is found and the frame
 accuracy after the best label permutation.
 
-    python benchmarks/em.py [--demos 50] [--steps 20000] [--robustness]
+    python benchmarks/em.py [--demos 50] [--steps 20000] [--phases 3 6 10] [--robustness]
 """
 
 import argparse
@@ -46,13 +47,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--demos", type=int, default=50)
     parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--phases", type=int, nargs="*", default=[3, 6, 10], help="K to time (none: skip the timing)")
     parser.add_argument("--robustness", action="store_true")
     args = parser.parse_args()
     report = {"threads": torch.get_num_threads(), "demos": args.demos, "steps_per_demo": args.steps}
     start = time.perf_counter()
     demos = sample_demonstrations(reference_model(3), args.demos, args.steps + 1, seed=0)
     report["sampling_seconds"] = round(time.perf_counter() - start, 2)
-    for k in (3, 6, 10):
+    for k in args.phases:
         model = pm.InputDrivenARHMM(k)
         data = model.prepare(demos)
         model.initialize(data, torch.Generator().manual_seed(0))
@@ -70,6 +72,10 @@ def main() -> None:
             result = inference.fit_em(model, demos, restarts=1, seed=0, progress=False)
             entry.update(fit_seconds=round(time.perf_counter() - start, 2), iterations=result.num_iterations,
                          log_likelihood_per_step=result.log_likelihood / result.num_steps)
+            # At convergence the warm-started Newton M-step needs a single pass.
+            converged = seconds_per_iteration(model, data)
+            entry["converged_seconds_per_iteration"] = converged.pop("total")
+            entry["converged_parts"] = converged
         report[f"K={k}"] = entry
     long = pm.Demonstration(np.concatenate([d.time[:-1] + 200.0 * i for i, d in enumerate(demos)] + [[200.0 * len(demos)]]),
                             np.concatenate([d.state[:-1] for d in demos] + [demos[-1].state[-1:]]),

@@ -19,8 +19,10 @@ from .dispatch import use_compiled
 
 # Rows of the Hessian accumulate over at most this many samples at a time (memory bound).
 _CHUNK = 1 << 16
-# The compiled Newton statistics are summed over this many chunks of samples (one per task).
+# The compiled Newton statistics are summed over this many chunks of samples (one per task)...
 _KERNEL_CHUNKS = 16
+# ... within blocks of samples whose per-sample terms hold about this many numbers.
+_KERNEL_CHUNK_ELEMENTS = 1 << 20
 
 
 class SoftmaxFit(NamedTuple):
@@ -90,8 +92,9 @@ def _compiled_softmax(features: Tensor, weights: Tensor, allowed: Tensor | None)
 def _compiled_log_probabilities(features: Tensor, weights: Tensor, allowed: Tensor | None) -> Tensor:
     """:func:`_compiled_softmax`'s log-probabilities, computed in chunks of samples that stay in cache."""
     out = features.new_empty(features.shape[0], *weights.shape[:2])
-    for start in range(0, features.shape[0], _CHUNK):
-        out[start : start + _CHUNK] = _compiled_softmax(features[start : start + _CHUNK], weights, allowed)[0]
+    chunk = max(256, _KERNEL_CHUNK_ELEMENTS // weights.shape[:2].numel())
+    for start in range(0, features.shape[0], chunk):
+        out[start : start + chunk] = _compiled_softmax(features[start : start + chunk], weights, allowed)[0]
     return out
 
 
@@ -196,8 +199,10 @@ def _compiled_newton_statistics(weights, features, counts, allowed, free) -> tup
     gradient = features.new_zeros(num_rows * num_classes, dim)
     moments = features.new_zeros(num_rows * pairs.shape[0], dim * (dim + 1) // 2)
     free_np, pairs_np = free.to(features.dtype).numpy(), pairs.numpy()
-    for start in range(0, features.shape[0], _CHUNK):
-        phi, chunk_counts = features[start : start + _CHUNK], counts[start : start + _CHUNK]
+    # Chunks of samples whose per-sample terms (R (K + P) numbers each) stay near 8 MB.
+    chunk = max(256, _KERNEL_CHUNK_ELEMENTS // (num_rows * (num_classes + pairs.shape[0])))
+    for start in range(0, features.shape[0], chunk):
+        phi, chunk_counts = features[start : start + chunk], counts[start : start + chunk]
         log_probs, probs = _compiled_softmax(phi, weights, allowed)
         residual = torch.empty_like(probs)
         curvature = phi.new_empty(phi.shape[0], num_rows, pairs.shape[0])
