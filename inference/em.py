@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from .messages import forward_backward
+from .duration import model_min_duration, smooth
 from .potentials import HMMPotentials, Posterior
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
 
@@ -25,6 +25,10 @@ class EMModel(Protocol):
     driver never looks inside it. ``log_prior`` is the log density of the priors
     the M-step maximises with, so that ``log_likelihood + log_prior`` never
     decreases.
+
+    A model may also have ``min_duration`` (default 1): its potentials are then those
+    of phases lasting at least that many steps (:mod:`inference.duration`), and
+    ``m_step`` receives phase posteriors whose ``xi`` counts the transition rows' use.
     """
 
     num_states: int
@@ -129,7 +133,7 @@ def fit_em(
     assert best is not None
     model.load_state_dict(best[1])
     summary = best[2]
-    posterior = forward_backward(model.potentials(batch), method=method)
+    posterior = smooth(model.potentials(batch), model_min_duration(model), method)
     if not summary["converged"]:
         warnings.warn(
             f"EM did not converge in {max_iter} iterations (best restart {summary['restart']}); "
@@ -156,9 +160,10 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart)
     history: list[float] = []
     events: list[tuple[int, int]] = []
     reseeded_last = False
+    min_duration = model_min_duration(model)
     for iteration in range(max_iter + 1):
         potentials = model.potentials(batch)
-        posterior = forward_backward(potentials, method=method)
+        posterior = smooth(potentials, min_duration, method)
         objective = float(posterior.log_likelihood.sum() + model.log_prior())
         num_steps = int(posterior.mask.sum())
         if not torch.isfinite(torch.tensor(objective)):

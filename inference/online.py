@@ -7,6 +7,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from .duration import collapse, expand_initial, expand_likelihood, expand_transition, model_min_duration
 from .messages import filter_predict, filter_update
 
 
@@ -15,7 +16,9 @@ class OnlineModel(Protocol):
     """What :class:`PhaseFilter` needs: the model's potentials for one sample at a time.
 
     An observation is whatever the caller passes to :meth:`PhaseFilter.update`
-    (for the AR-HMM: the state and the wrench of one sample).
+    (for the AR-HMM: the state and the wrench of one sample). A model with
+    ``min_duration`` above 1 (:mod:`inference.duration`) is filtered on its expanded
+    states and reported in phases.
     """
 
     num_states: int
@@ -46,6 +49,7 @@ class PhaseFilter:
 
     def __init__(self, model: OnlineModel):
         self.model = model
+        self._min_duration = model_min_duration(model)
         self.reset()
 
     def reset(self) -> None:
@@ -58,31 +62,33 @@ class PhaseFilter:
 
     def update(self, *observation: Any) -> Tensor:
         """Take one sample (e.g. ``state, wrench``) and return the predictive ``(K,)`` probabilities."""
-        model = self.model
+        model, d = self.model, self._min_duration
         if self._previous is None:
-            log_predicted = torch.log_softmax(model.online_log_initial(observation), -1)
+            log_predicted = torch.log_softmax(expand_initial(model.online_log_initial(observation), d), -1)
         else:
-            log_likelihood = model.online_log_likelihood(self._previous, observation)
+            log_likelihood = expand_likelihood(model.online_log_likelihood(self._previous, observation), d)
             self._log_filtered, evidence = filter_update(self._log_predicted, log_likelihood)
             self.log_likelihood += float(evidence)
-            log_predicted = filter_predict(self._log_filtered, model.online_log_transition(observation))
-        self._log_predicted, evidence = filter_update(log_predicted, model.online_log_early_likelihood(observation))
+            log_transition = expand_transition(model.online_log_transition(observation), d)
+            log_predicted = filter_predict(self._log_filtered, log_transition)
+        early = expand_likelihood(model.online_log_early_likelihood(observation), d)
+        self._log_predicted, evidence = filter_update(log_predicted, early)
         self.log_likelihood += float(evidence)
         self._previous = observation
         self.num_updates += 1
-        return self._log_predicted.exp()
+        return self.predicted
 
     @property
     def predicted(self) -> Tensor:
         """``(K,)`` p(rho_t | z_1..z_t): the phase of the step about to happen."""
         if self._log_predicted is None:
             raise RuntimeError("no sample yet: call update() first")
-        return self._log_predicted.exp()
+        return collapse(self._log_predicted.exp(), self._min_duration)
 
     @property
     def filtered(self) -> Tensor | None:
         """``(K,)`` p(rho_{t-1} | z_1..z_t), or ``None`` before the second sample."""
-        return None if self._log_filtered is None else self._log_filtered.exp()
+        return None if self._log_filtered is None else collapse(self._log_filtered.exp(), self._min_duration)
 
     @property
     def phase(self) -> int:

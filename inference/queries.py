@@ -6,7 +6,7 @@ from typing import Any
 
 from torch import Tensor
 
-from .messages import forward_backward, forward_filter, most_likely_path
+from . import duration
 from .potentials import Filtered, Posterior
 
 
@@ -14,21 +14,24 @@ def posterior(model: Any, data: Any, method: str = "auto") -> Posterior:
     """Smoothed phase posteriors of ``data`` under ``model``.
 
     A single item (not a list) gives that chain's :class:`Posterior` without the
-    batch dimension, trimmed to its length.
+    batch dimension, trimmed to its length. For a model with ``min_duration`` above 1,
+    ``xi`` holds expected transition counts (see :mod:`inference.duration`).
     """
-    result = forward_backward(model.potentials(model.prepare(data)), method=method)
+    result = duration.smooth(model.potentials(model.prepare(data)), duration.model_min_duration(model), method)
     return result if _is_batch(data) else result.chain(0)
 
 
 def viterbi(model: Any, data: Any) -> Tensor:
     """Most probable phase of every step: ``(N, T)`` (``-1`` on padding), or ``(T,)`` for one item."""
-    paths, _ = most_likely_path(model.potentials(model.prepare(data)))
+    potentials, min_duration = model.potentials(model.prepare(data)), duration.model_min_duration(model)
+    paths, _ = duration.most_likely_path(potentials, min_duration)
     return paths if _is_batch(data) else paths[0]
 
 
 def filtered(model: Any, data: Any) -> Filtered:
     """Predicted and filtered phase probabilities (causal, what an online filter sees)."""
-    result = forward_filter(model.potentials(model.prepare(data)))
+    potentials, min_duration = model.potentials(model.prepare(data)), duration.model_min_duration(model)
+    result = duration.filtered(potentials, min_duration)
     if _is_batch(data):
         return result
     length = int(result.mask[0].sum())

@@ -170,6 +170,9 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
                              "coordinates (0.2: the pressing force varies by about 20%% between demonstrations)")
     parser.add_argument("--mirror", choices=("x", "y", "z"), help="one phase for both sides of a chamfer symmetric about this axis")
     parser.add_argument("--ordered", action="store_true", help="phases only move forward in their order")
+    parser.add_argument("--min-duration", type=_positive, default=1, metavar="STEPS",
+                        help="with --ordered: every phase lasts at least this many samples, except the last "
+                             "of a demonstration (default 1)")
     parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
     parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
@@ -183,6 +186,10 @@ def run_fit(args: argparse.Namespace) -> int:
     from phasemodels.modelfile import fit_summary, save_model
     from phasemodels.selection import select_phases
 
+    if args.min_duration > 1 and not args.ordered:
+        raise UsageError("--min-duration above 1 needs --ordered")
+    if args.min_duration > 1 and args.method == "svi":
+        raise UsageError("--method svi has no minimum phase duration; use --method em")
     out = _check_output(args.out, args.force)
     fit_svi = _svi_fitter() if args.method == "svi" else None
     if args.method == "svi" and fit_svi is None:
@@ -190,7 +197,7 @@ def run_fit(args: argparse.Namespace) -> int:
     demos = _load_demos(args.demos, args)
     fit_options = {"max_iter": args.max_iter}
     options = {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
-               "mirror": args.mirror, "ordered": args.ordered}
+               "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration}
     if args.phases == "auto":
         selection = select_phases(
             demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed,

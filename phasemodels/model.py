@@ -11,6 +11,7 @@ from torch import Tensor, nn
 
 import inference
 from inference import HMMPotentials, Posterior
+from inference.duration import check_min_duration
 
 from .batch import DemoBatch, pad_rows
 from .demonstration import Demonstration
@@ -66,7 +67,8 @@ class InputDrivenARHMM(nn.Module):
     a component with its own exact M-step) go beyond it: ``wrench_observation``
     adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)``, ``mirror`` makes the dynamics of
     the two sides of a symmetric chamfer one phase, ``ordered`` makes the phases
-    run left to right.
+    run left to right, ``min_duration`` makes each of them last a minimum number of
+    steps (:mod:`inference.duration`).
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
@@ -86,6 +88,10 @@ class InputDrivenARHMM(nn.Module):
         mirror: ``"x"``, ``"y"`` or ``"z"``: reflect each step onto one side of the plane
             through the goal normal to that axis (:mod:`phasemodels.symmetry`).
         ordered: transitions only go forward in the phase order.
+        min_duration: with ``ordered``, every phase lasts at least this many steps, except
+            the last phase of a demonstration, which its end may cut short. The
+            transition row of a phase applies once it has lasted that long; posteriors,
+            paths and samples stay in phases.
         init: k-means features for the first M-step: ``"motion"`` (state increments and
             wrench, standardised), ``"contact"`` (contact coordinates of the wrench, see
             :mod:`phasemodels.wrench_observation`), or ``"auto"`` (contact when the
@@ -105,6 +111,7 @@ class InputDrivenARHMM(nn.Module):
         wrench_min_std: float = 0.0,
         mirror: str | None = None,
         ordered: bool = False,
+        min_duration: int = 1,
         init: str = "auto",
         dtype: torch.dtype = torch.float64,
     ):
@@ -120,6 +127,9 @@ class InputDrivenARHMM(nn.Module):
             raise ValueError(f"wrench_min_std must be non-negative, got {wrench_min_std!r}")
         self.wrench_observation, self.mirror, self.ordered, self.init = wrench_observation, mirror, ordered, init
         self.wrench_min_std = float(wrench_min_std)
+        self.min_duration = check_min_duration(min_duration)
+        if self.min_duration > 1 and not ordered:
+            raise ValueError(f"min_duration={min_duration} needs ordered=True (phases that run left to right)")
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
         self.transitions: SoftmaxTransitions | None = None
@@ -292,6 +302,8 @@ class InputDrivenARHMM(nn.Module):
         """The Pyro model of this model on ``data``, phases marginalised exactly (:mod:`phasemodels.pyro_model`)."""
         from .pyro_model import ARHMMPyroModel
 
+        if self.min_duration > 1:
+            raise NotImplementedError("the Pyro model has no minimum phase duration; fit with min_duration=1")
         return ARHMMPyroModel(self, self.prepare(data), bayesian=bayesian, priors=priors)
 
     def load_pyro_params(self, state: dict) -> None:
@@ -340,6 +352,7 @@ class InputDrivenARHMM(nn.Module):
         goal_t = self.goal if goal is None else torch.as_tensor(np.asarray(goal), dtype=self.dtype)
         goal_t = goal_t.expand(num, m)
         phases = torch.zeros(num, longest, dtype=torch.long)
+        run = torch.zeros(num, dtype=torch.long)  # steps the current phase has lasted
         scale_tril = self.dynamics.scale_tril
         rows = torch.arange(num)
         eye = torch.eye(m, dtype=self.dtype)
@@ -351,7 +364,9 @@ class InputDrivenARHMM(nn.Module):
                 logits = self.transitions.log_initial(phi)
             else:
                 logits = self.transitions.log_transition(phi[:, None])[rows, 0, phases[:, t - 1]]
-            phases[:, t] = torch.multinomial(logits.exp(), 1, generator=generator).squeeze(-1)
+            drawn = torch.multinomial(logits.exp(), 1, generator=generator).squeeze(-1)
+            phases[:, t] = drawn if t == 0 else torch.where(run < self.min_duration, phases[:, t - 1], drawn)
+            run = torch.where((t > 0) & (phases[:, t] == phases[:, t - 1]), run + 1, torch.ones_like(run))
             k = phases[:, t]
             inputs = torch.cat([steps.wrench[:, 0], torch.ones(num, 1, dtype=self.dtype)], -1)
             increment = torch.einsum("nij,nj->ni", self.dynamics.transition_matrix[k] - eye, steps.state[:, 0])
@@ -381,7 +396,8 @@ class InputDrivenARHMM(nn.Module):
         return demos
 
     def extra_repr(self) -> str:
-        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}"
+        duration = f", min_duration={self.min_duration}" if self.min_duration > 1 else ""
+        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}"
 
     def _require_built(self) -> None:
         if not self.is_built:

@@ -9,7 +9,8 @@ The tensors are the model's ``state_dict`` (plus optional tensors named
      "state_names": ["x", "y", "z"], "wrench_names": ["fx", "fy", "fz"],
      "feature_names": ["fx", "fy", "fz", "1"],
      "hyperparameters": {"l2": 1.0, "ridge": 0.01, "covariance_floor": 1e-06},
-     "options": {"wrench_observation": true, "wrench_min_std": 0.2, "mirror": null, "ordered": true},
+     "options": {"wrench_observation": true, "wrench_min_std": 0.2, "mirror": null, "ordered": true,
+                 "min_duration": 10},
      "dtype": "float64",
      "fit": {"log_likelihood": ..., "converged": true, "iterations": 12, "restarts": 3, "method": "em", ...},
      "extras": {...}, "extra_tensors": ["extras.stiffness", ...]}
@@ -54,8 +55,9 @@ STRUCTURE_OPTIONS = {
     "wrench_min_std": (int, float),
     "mirror": (str, type(None)),
     "ordered": (bool,),
+    "min_duration": (int,),
 }
-OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0}
+OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "min_duration": 1}
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "fit_summary", "load_model", "save_model"]
 
@@ -86,7 +88,7 @@ class ModelHeader:
         state_names, wrench_names, feature_names: the layout the model was fitted on.
         hyperparameters: ``l2``, ``ridge``, ``covariance_floor``.
         options: the structural constructor options (``wrench_observation``, ``wrench_min_std``,
-            ``mirror``, ``ordered``).
+            ``mirror``, ``ordered``, ``min_duration``).
         dtype: ``"float64"`` or ``"float32"``.
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).
@@ -292,7 +294,9 @@ def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ModelFileError(path, f"the header's hyperparameter {name!r} is {value!r}, expected a finite number")
     for name, value in header["options"].items():
-        if name not in STRUCTURE_OPTIONS or not isinstance(value, STRUCTURE_OPTIONS[name]):
+        if name not in STRUCTURE_OPTIONS or not isinstance(value, STRUCTURE_OPTIONS[name]) or (
+            isinstance(value, bool) and bool not in STRUCTURE_OPTIONS[name]
+        ):
             raise ModelFileError(path, f"the header's option {name!r} = {value!r} is not a known model option")
     return header
 

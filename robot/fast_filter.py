@@ -60,6 +60,8 @@ class FastPhaseFilter:
             raise ValueError("model: the fast filter needs a fitted model")
         if model.features.name not in _FEATURES:
             raise ValueError(f"model: the fast filter knows the features {_FEATURES}, not {model.features.name!r}")
+        if getattr(model, "min_duration", 1) != 1:
+            raise ValueError("model: the fast filter has no minimum phase duration; use inference.PhaseFilter")
         kinds = [type(component) for component in model.emissions]
         if kinds not in ([LinearGaussianDynamics], [LinearGaussianDynamics, WrenchObservation]):
             raise ValueError(f"model: the fast filter knows dynamics and the wrench term, not {kinds}")

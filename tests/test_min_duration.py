@@ -1,0 +1,279 @@
+"""Minimum phase duration: exact phase posteriors, paths and filters, optimal M-steps, files and flags.
+
+Semantics under test: every run of a phase lasts at least ``min_duration`` steps,
+except the last run of a demonstration, which the end of the data may cut short.
+"""
+
+import itertools
+import os
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+import inference
+import phasemodels as pm
+from inference import duration
+from phasemodels.modelfile import load_model, save_model
+from phasemodels.synthetic import reference_model, sample_demonstrations
+from test_m_steps import complete_data_objective
+
+OPTIONS = dict(wrench_observation=True, ordered=True)
+
+
+def fitted_model(num_phases, min_duration, seed=0):
+    demos = sample_demonstrations(reference_model(num_phases), 2, 200, seed=seed)
+    model = pm.InputDrivenARHMM(num_phases, min_duration=min_duration, **OPTIONS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", inference.ConvergenceWarning)  # a few iterations give test parameters
+        inference.fit_em(model, demos, restarts=1, seed=seed, max_iter=5, tol=1.0)
+    return model, demos
+
+
+def step_terms(model, demo):
+    """Per-step log densities ``(T, K)``, log initial ``(K,)`` and log transition rows ``(T, K, K)``, in numpy."""
+    trans, dyn, observation = model.transitions, model.dynamics, model.emissions[1]
+    allowed = trans.allowed.numpy()
+    num_steps, k = demo.num_samples - 1, model.n_phases
+    emission = np.zeros((num_steps, k))
+    rows = np.zeros((num_steps, k, k))
+    for t in range(num_steps):
+        s_now, s_next, w = demo.state[t], demo.state[t + 1], demo.wrench[t]
+        phi = np.append(w, 1.0)
+        if t == 0:
+            logits = trans.initial_weights.numpy() @ phi
+            initial = logits - np.logaddexp.reduce(logits)
+        logits = np.where(allowed, trans.transition_weights.numpy() @ phi, -np.inf)
+        rows[t] = logits - np.logaddexp.reduce(logits, axis=-1, keepdims=True)
+        c, log_jacobian = observation.contact_coordinates(torch.as_tensor(w))
+        for j in range(k):
+            mean = dyn.transition_matrix[j].numpy() @ s_now + dyn.input_matrix[j].numpy() @ phi
+            emission[t, j] = multivariate_normal(mean, dyn.covariance[j].numpy()).logpdf(s_next)
+            emission[t, j] += multivariate_normal(observation.mean[j].numpy(), observation.covariance[j].numpy()).logpdf(c.numpy())
+            emission[t, j] += float(log_jacobian)
+    return emission, initial, rows
+
+
+def reference_log_joint(terms, path, min_duration):
+    """log p(phase path, data) from the definition: a phase may change only after lasting ``min_duration`` steps.
+
+    While the current run is shorter, staying is certain and uses no transition row;
+    once it is long enough, the row of ``W[i]`` gives both staying and leaving.
+    """
+    emission, initial, rows = terms
+    total, run = initial[path[0]] + emission[0, path[0]], 1
+    for t in range(1, len(path)):
+        i, j = path[t - 1], path[t]
+        if run < min_duration:
+            if j != i:
+                return -np.inf
+            run += 1
+        else:
+            total += rows[t, i, j]
+            run = run + 1 if j == i else 1
+        total += emission[t, j]
+    return total
+
+
+def enumerate_paths(terms, num_phases, min_duration, length):
+    paths = list(itertools.product(range(num_phases), repeat=length))
+    scores = np.array([reference_log_joint(terms, p, min_duration) for p in paths])
+    return paths, scores
+
+
+@pytest.mark.parametrize("num_phases, min_duration", [(2, 2), (3, 3)])
+def test_phase_posteriors_paths_and_filter_match_enumeration(num_phases, min_duration):
+    model, demos = fitted_model(num_phases, min_duration)
+    change = int(np.flatnonzero(np.diff(demos[0].phase))[0])  # 8 samples around the first phase change
+    window = slice(change - 3, change + 5)
+    demo = pm.Demonstration(demos[0].time[window], demos[0].state[window], demos[0].wrench[window], name="short")
+    terms = step_terms(model, demo)
+    length = demo.num_samples - 1
+    paths, scores = enumerate_paths(terms, num_phases, min_duration, length)
+    log_z = np.logaddexp.reduce(scores)
+    weights = np.exp(scores - log_z)
+    gamma = np.zeros((length, num_phases))
+    counts = np.zeros((length - 1, num_phases, num_phases))  # uses of the transition rows
+    for path, weight in zip(paths, weights):
+        gamma[np.arange(length), path] += weight
+        run = 1
+        for t in range(1, length):
+            if run >= min_duration:
+                counts[t - 1, path[t - 1], path[t]] += weight
+            run = run + 1 if path[t] == path[t - 1] else 1
+    posterior = inference.posterior(model, demo)
+    # Float64 densities of order 10-100 nats: round-off far below 1e-8.
+    assert abs(float(posterior.log_likelihood) - log_z) < 1e-8 * abs(log_z)
+    np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
+    np.testing.assert_allclose(posterior.xi.numpy(), counts, atol=1e-9)
+    assert counts[:, range(num_phases), range(num_phases)].sum() < length - 1.5  # the data does change phase
+    np.testing.assert_array_equal(inference.viterbi(model, demo).numpy(), paths[int(np.argmax(scores))])
+    # Filtering: the last step's marginal of the enumeration over every prefix.
+    result = inference.filtered(model, demo)
+    for t in range(length):
+        prefix_paths, prefix_scores = enumerate_paths(terms, num_phases, min_duration, t + 1)
+        prefix_weights = np.exp(prefix_scores - np.logaddexp.reduce(prefix_scores))
+        expected = np.bincount([p[-1] for p in prefix_paths], prefix_weights, minlength=num_phases)
+        np.testing.assert_allclose(result.filtered[t].numpy(), expected, atol=1e-9)
+    assert abs(float(result.log_likelihood) - log_z) < 1e-8 * abs(log_z)
+    # The online filter gives the offline filter's numbers in phases.
+    online = inference.PhaseFilter(model)
+    for t in range(demo.num_samples):
+        predicted = online.update(demo.state[t], demo.wrench[t])
+        if t < length:
+            np.testing.assert_allclose(predicted.numpy(), result.predicted[t].numpy(), atol=1e-12)
+        if t > 0:
+            np.testing.assert_allclose(online.filtered.numpy(), result.filtered[t - 1].numpy(), atol=1e-12)
+
+
+def test_structured_smoother_equals_the_generic_one_on_the_expanded_chain():
+    generator = torch.Generator().manual_seed(0)
+    k, d, lengths = 3, 4, [23, 9, 1]
+    allowed = torch.ones(k, k, dtype=torch.bool).triu()
+    logits = torch.randn(3, 22, k, k, generator=generator, dtype=torch.float64)
+    potentials = inference.HMMPotentials(
+        torch.randn(3, k, generator=generator, dtype=torch.float64).log_softmax(-1),
+        logits.masked_fill(~allowed, -torch.inf).log_softmax(-1),
+        3 * torch.randn(3, 23, k, generator=generator, dtype=torch.float64),
+        torch.arange(23)[None] < torch.tensor(lengths)[:, None],
+    )
+    fast = duration.forward_backward(potentials, d)
+    generic = inference.forward_backward(duration.expand(potentials, d))
+    # Both exact in float64 over 23 steps: agreement to round-off.
+    np.testing.assert_allclose(fast.log_likelihood.numpy(), generic.log_likelihood.numpy(), rtol=1e-12)
+    np.testing.assert_allclose(fast.gamma.numpy(), duration.collapse(generic.gamma, d).numpy(), atol=1e-10)
+    expanded_xi = generic.xi.unflatten(-1, (k, d)).unflatten(-3, (k, d))[:, :, :, d - 1]  # from last sub-states
+    rows = expanded_xi[..., 0].clone()
+    rows[..., range(k), range(k)] = expanded_xi[:, :, range(k), range(k), d - 1]
+    np.testing.assert_allclose(fast.xi.numpy(), rows.numpy(), atol=1e-10)
+    paths, log_joint = duration.most_likely_path(potentials, d)
+    expanded_paths, expanded_joint = inference.most_likely_path(duration.expand(potentials, d))
+    np.testing.assert_array_equal(paths.numpy(), torch.where(expanded_paths >= 0, expanded_paths // d, -1).numpy())
+    np.testing.assert_allclose(log_joint.numpy(), expanded_joint.numpy(), rtol=1e-12)
+
+
+def runs(labels):
+    """Lengths of the runs of equal values in ``labels``."""
+    change = np.flatnonzero(np.diff(labels)) + 1
+    return np.diff(np.concatenate([[0], change, [len(labels)]]))
+
+
+def test_paths_and_samples_respect_the_minimum_duration():
+    d = 15
+    model, demos = fitted_model(3, d)
+    samples = model.sample([demo.wrench for demo in demos], demos[0].state[0], torch.Generator().manual_seed(1))
+    checked = 0
+    for data in (demos, samples):
+        paths = inference.viterbi(model, data)
+        for n, demo in enumerate(data):
+            for labels in (paths[n, : demo.num_samples - 1].numpy(), demo.phase[:-1] if data is samples else None):
+                if labels is None:
+                    continue
+                lengths = runs(labels)
+                assert (lengths[:-1] >= d).all(), lengths  # the last run may be cut by the end
+                checked += len(lengths) - 1
+    assert checked > 0  # phase changes were found to check
+
+
+def test_m_step_is_the_optimum_of_the_expected_objective():
+    model, demos = fitted_model(3, 5)
+    data = model.prepare(demos)
+    posterior = inference.posterior(model, data)
+    model.m_step(data, posterior)
+    best = complete_data_objective(model, data, posterior)
+    state = {key: value.clone() for key, value in model.state_dict().items()}
+    free = model.transitions.allowed & ~torch.eye(3, dtype=torch.bool)
+    # The transition rows: the gradient of the objective vanishes on the free weights.
+    weights = state["transitions.transition_weights"].clone().requires_grad_()
+    model.transitions.transition_weights = weights
+    (gradient,) = torch.autograd.grad(complete_data_objective(model, data, posterior), [weights])
+    # Newton stops at a decrement of 1e-10 relative: the gradient is far below 1e-6.
+    assert gradient[free].abs().max() < 1e-6
+    model.load_state_dict(state)
+    generator = torch.Generator().manual_seed(1)
+    names = [key for key in state if key.endswith(("mean", "scale_tril", "input_matrix", "transition_matrix", "weights"))]
+    for key in names:
+        for trial in range(3):
+            perturbed = dict(state)
+            noise = torch.randn(state[key].shape, generator=generator, dtype=torch.float64)
+            scale = state[key].abs().amax() + 1e-3
+            if key.endswith("scale_tril"):  # relative to each factor's own size, so it stays a Cholesky factor
+                diagonal = state[key].diagonal(dim1=-2, dim2=-1).abs()
+                noise, scale = torch.tril(noise), state[key].abs() + 1e-3 * diagonal.amin(-1)[..., None, None]
+            if key.endswith("transition_weights"):
+                noise = noise * free[..., None]
+            if key.endswith("initial_weights"):
+                noise[0] = 0  # the reference class
+            perturbed[key] = state[key] + 1e-4 * noise * scale
+            model.load_state_dict(perturbed)
+            assert complete_data_objective(model, data, posterior) < best, key
+    model.load_state_dict(state)
+
+
+def test_em_never_decreases_and_reseeding_counts_phases():
+    demos = sample_demonstrations(reference_model(3), 2, 200, seed=2)
+    model = pm.InputDrivenARHMM(3, min_duration=8, **OPTIONS)
+    result = inference.fit_em(model, demos, restarts=1, seed=0, max_iter=15, tol=1e-3)
+    history = np.array(result.history)
+    assert result.posterior.gamma.shape[-1] == 3 and model.num_states == 3
+    if not result.reseeded:
+        assert (np.diff(history) > -1e-9 * (np.abs(history[1:]) + result.num_steps)).all()
+    np.testing.assert_allclose(result.posterior.gamma.sum(-1)[result.posterior.mask].numpy(), 1.0, atol=1e-12)
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="ordered"):
+        pm.InputDrivenARHMM(3, min_duration=2)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="min_duration"):
+            pm.InputDrivenARHMM(3, ordered=True, min_duration=bad)
+    model, demos = fitted_model(2, 2)
+    with pytest.raises(NotImplementedError):
+        model.pyro_model(demos)
+    from robot.fast_filter import FastPhaseFilter
+
+    with pytest.raises(ValueError, match="minimum phase duration"):
+        FastPhaseFilter(model)  # the sequencer then falls back to inference.PhaseFilter
+
+
+def test_model_file_round_trip(tmp_path):
+    model, demos = fitted_model(2, 4)
+    loaded, header = load_model(save_model(model, tmp_path / "m.safetensors"))
+    assert header.options["min_duration"] == 4 and loaded.min_duration == 4
+    np.testing.assert_array_equal(inference.viterbi(loaded, demos).numpy(), inference.viterbi(model, demos).numpy())
+    # Models without the constraint keep files older readers accept: no entry.
+    plain = pm.InputDrivenARHMM(2, **OPTIONS).build(model.state_names, model.wrench_names)
+    plain.load_state_dict(model.state_dict())
+    _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
+    assert "min_duration" not in header.options
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def phasemodels(*arguments, cwd):
+    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "phasemodels.cli", *map(str, arguments)],
+        cwd=cwd, env=environment, capture_output=True, text=True, timeout=300,
+    )
+
+
+def test_fit_flag(tmp_path):
+    from phasemodels.io import save_demonstrations
+
+    paths = save_demonstrations(sample_demonstrations(reference_model(2), 1, 150, seed=0), tmp_path)
+    out = tmp_path / "model.safetensors"
+    common = (*paths, "--phases", 2, "--restarts", 1, "--max-iter", 5, "--no-primitives", "--out", out)
+    for bad, fragment in (("0", "--min-duration"), ("3", "--ordered")):
+        extra = () if bad == "3" else ("--ordered",)
+        result = phasemodels("fit", *common, *extra, "--min-duration", bad, cwd=tmp_path)
+        assert result.returncode == 2 and fragment in result.stderr and not out.exists(), result.stderr
+    result = phasemodels("fit", *common, "--ordered", "--min-duration", 3, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    loaded, header = load_model(out)
+    assert header.options["min_duration"] == 3 and header.options["ordered"] and loaded.min_duration == 3
