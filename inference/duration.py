@@ -58,16 +58,8 @@ def forward_backward(potentials: HMMPotentials, min_duration: int) -> Posterior:
     when ``min_duration`` is 1). Works on any device and float dtype.
     """
     potentials.validate()
-    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
-    with torch.enable_grad():
-        log_transition, log_likelihood = log_transition.requires_grad_(), log_likelihood.requires_grad_()
-        log_z = _recursion(HMMPotentials(log_initial, log_transition, log_likelihood, mask), check_min_duration(min_duration), _log_sum)
-        if log_transition.shape[1] == 0:
-            (gamma,) = torch.autograd.grad(log_z.sum(), [log_likelihood])
-            xi = torch.zeros_like(log_transition)
-        else:
-            gamma, xi = torch.autograd.grad(log_z.sum(), [log_likelihood, log_transition])
-    return Posterior(log_z.detach(), gamma * mask[..., None], xi * mask[:, 1:, None, None], mask)
+    d = check_min_duration(min_duration)
+    return messages.posterior_from_partition(potentials, lambda detached: _recursion(detached, d, _log_sum))
 
 
 def most_likely_path(potentials: HMMPotentials, min_duration: int) -> tuple[Tensor, Tensor]:

@@ -11,6 +11,8 @@ about the model that produced them. Two smoothers give the same answer:
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import Tensor
 
@@ -155,12 +157,21 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
 
 
 def _scan_forward_backward(potentials: HMMPotentials) -> Posterior:
+    return posterior_from_partition(potentials, log_partition)
+
+
+def posterior_from_partition(potentials: HMMPotentials, partition: Callable[[HMMPotentials], Tensor]) -> Posterior:
+    """Posteriors as the gradient of ``partition(potentials)``, a differentiable ``(N,)`` log partition.
+
+    gamma is the gradient with respect to the log likelihoods and xi with respect to
+    the log transitions (for a chain with constraints, the expected use of each
+    transition entry).
+    """
     log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
     with torch.enable_grad():
-        log_initial = log_initial.requires_grad_()
         log_transition = log_transition.requires_grad_()
         log_likelihood = log_likelihood.requires_grad_()
-        log_z = log_partition(HMMPotentials(log_initial, log_transition, log_likelihood, mask))
+        log_z = partition(HMMPotentials(log_initial, log_transition, log_likelihood, mask))
         if log_transition.shape[1] == 0:
             (gamma,) = torch.autograd.grad(log_z.sum(), [log_likelihood])
             xi = torch.zeros_like(log_transition)

@@ -5,9 +5,6 @@ except the last run of a demonstration, which the end of the data may cut short.
 """
 
 import itertools
-import os
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -20,6 +17,7 @@ import phasemodels as pm
 from inference import duration
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
+from test_cli import phasemodels
 from test_m_steps import complete_data_objective
 
 OPTIONS = dict(wrench_observation=True, ordered=True)
@@ -252,15 +250,6 @@ def test_model_file_round_trip(tmp_path):
     assert "min_duration" not in header.options
 
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def phasemodels(*arguments, cwd):
-    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
-    return subprocess.run(
-        [sys.executable, "-m", "phasemodels.cli", *map(str, arguments)],
-        cwd=cwd, env=environment, capture_output=True, text=True, timeout=300,
-    )
 
 
 def test_fit_flag(tmp_path):
