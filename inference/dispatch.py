@@ -11,13 +11,20 @@ from torch import Tensor
 _enabled = True
 
 
-def use_compiled(*tensors: Tensor) -> bool:
-    """Whether the kernels apply: float64 CPU tensors, none of them recorded by autograd.
+# Below this many samples a kernel's launch costs more than it saves (online filtering
+# evaluates one sample per control cycle).
+MIN_SAMPLES = 4096
 
-    Everything else (other devices and dtypes, gradients for SVI) takes the torch
-    code, which computes the same values.
+
+def use_compiled(num_samples: int, *tensors: Tensor) -> bool:
+    """Whether the kernels apply: ``num_samples`` of work on float64 CPU tensors, none recorded by autograd.
+
+    Everything else (small inputs, other devices and dtypes, gradients for SVI) takes
+    the torch code, which computes the same values.
     """
-    if not _enabled or not all(x.device.type == "cpu" and x.dtype == torch.float64 for x in tensors):
+    if not _enabled or num_samples < MIN_SAMPLES:
+        return False
+    if not all(x.device.type == "cpu" and x.dtype == torch.float64 for x in tensors):
         return False
     return not (torch.is_grad_enabled() and any(x.requires_grad for x in tensors))
 

@@ -98,7 +98,7 @@ def whitened_residual_log_density(
         regressors: ``(N, T, a)``; inputs: ``(N, T, b)``; targets: ``(N, T, m)``.
         whitening: ``(K, r, a + b + 1 + m)``; constant: ``(K,)``.
     """
-    if use_compiled(regressors, inputs, targets, whitening, constant):
+    if use_compiled(regressors.shape[:-1].numel(), regressors, inputs, targets, whitening, constant):
         from .kernels import use_torch_threads, whitened_residual_log_density as kernel
 
         out = regressors.new_empty(*regressors.shape[:2], whitening.shape[0])

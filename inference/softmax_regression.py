@@ -59,7 +59,7 @@ def softmax_log_probabilities(features: Tensor, weights: Tensor, allowed: Tensor
     get -inf. Differentiable; float64 CPU tensors that need no gradient take a compiled
     kernel, since torch's softmax over a handful of classes is slow.
     """
-    if use_compiled(features, weights):
+    if use_compiled(features.shape[0], features, weights):
         return _compiled_log_probabilities(features, weights, allowed)
     return masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
 
@@ -175,7 +175,7 @@ def _newton_statistics(weights: Tensor, features: Tensor, counts: Tensor, allowe
     ``free`` are meaningless (the caller masks them).
     """
     num_rows, num_classes, dim = weights.shape
-    if use_compiled(features, weights, counts):
+    if use_compiled(features.shape[0], features, weights, counts):
         return _compiled_newton_statistics(weights, features, counts, allowed, free)
     log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
     terms = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs))

@@ -5,12 +5,21 @@ need gradients take the torch code (which is also what other devices run). Each
 test computes both on the same inputs: with ``requires_grad`` for the torch side.
 """
 
+import pytest
 import torch
 
 import inference
+from inference import dispatch
 from inference.softmax_regression import _newton_statistics
 
 torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def compiled_for_small_inputs(monkeypatch):
+    """The kernels normally start at dispatch.MIN_SAMPLES samples; these inputs are smaller."""
+    monkeypatch.setattr(dispatch, "MIN_SAMPLES", 1)
+    assert dispatch.use_compiled(2, torch.zeros(2))
 
 
 def _features(n, d, generator, scale=3.0):
