@@ -61,7 +61,7 @@ def weighted_linear_regression(
     safe_total = total.clamp_min(torch.finfo(dtype).tiny)
     sums = moments[:, num_inputs]  # (K, q): weighted sums of every column
     means = sums / safe_total[:, None]
-    # Scatter about each component's own mean; it stays positive semi-definite.
+    # Scatter about each component's own mean, from the moments of the globally centred columns.
     scatter = moments - sums[:, :, None] * means[:, None, :]
     x_cols, y_cols = slice(0, num_inputs), slice(num_inputs + 1, None)
     sxx, syx, syy = scatter[:, x_cols, x_cols], scatter[:, y_cols, x_cols], scatter[:, y_cols, y_cols]

@@ -174,7 +174,6 @@ def _newton_statistics(weights: Tensor, features: Tensor, counts: Tensor, allowe
     ``counts`` is ``(n, R, K)``. Unpenalised; Hessian entries of classes that are not
     ``free`` are meaningless (the caller masks them).
     """
-    num_rows, num_classes, dim = weights.shape
     if use_compiled(features.shape[0], features, weights, counts):
         return _compiled_newton_statistics(weights, features, counts, allowed, free)
     log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
