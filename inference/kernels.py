@@ -4,9 +4,9 @@ They run for float64 CPU tensors outside autograd (:func:`inference.dispatch.use
 the torch code they stand in for is what gradients and other devices use, and the
 tests check that both agree. Each kernel is parallel over chains or chunks of
 samples on as many threads as torch uses (:func:`use_torch_threads`), so a
-process-pool worker limited to one torch thread stays on one core. They take no
-transcendental functions they can leave to torch, whose vectorised ``exp`` is
-several times faster than a scalar one.
+process-pool worker limited to one torch thread stays on one core. A scalar
+``math.exp`` is several times slower than torch's vectorised one: kernels leave
+exponentials to torch or take :func:`exp_nonpositive`, which vectorises.
 
 The forward-backward kernel runs in probability space with per-step
 normalisation. It takes the transitions as probabilities (``exp`` of the log
@@ -133,72 +133,201 @@ def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, ga
         log_norm[n] = log_total
 
 
-@numba.njit(parallel=True, cache=True)
-def shifted_logits(features, weights, offsets, out):
-    """``out[t, r, j] = W_rj . phi_t + offsets[r, j]`` minus its maximum over j.
+# exp(x) = 2^k exp(r) with x = k ln 2 + r, |r| <= ln 2 / 2; ln 2 is split so that k * _LN2_HIGH is exact.
+_LOG2_E = 1.4426950408889634
+_LN2_HIGH = 6.93147180369123816490e-01
+_LN2_LOW = 1.90821492927058770002e-10
+# Samples the Newton kernel processes together, class-major, so its loops over them vectorise.
+_BLOCK = 128
 
-    ``offsets`` is 0 for allowed classes and -inf for structural zeros (written without
-    branches, which keeps the loop fast).
+
+@numba.njit(cache=True)
+def exp_nonpositive(x):
+    """``exp(x)`` for ``x <= 0`` (-inf included) within one unit in the last place, in code that vectorises.
+
+    A call of ``math.exp`` per value keeps loops scalar; this range reduction, the
+    Taylor polynomial of exp(r) to degree 13 (truncation below 2e-16 relative) and
+    the power of two built from its bits (in two factors, so results reach the
+    smallest subnormal) compile to SIMD instructions inside a loop.
+    """
+    x = -746.0 if x < -746.0 else x  # exp(-746) rounds to 0; a select (NaN stays), where max() keeps loops scalar
+    k = math.floor(x * _LOG2_E + 0.5)
+    r = (x - k * _LN2_HIGH) - k * _LN2_LOW
+    p = 1.0 / 6227020800.0
+    p = p * r + 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    power = np.int64(k)
+    half = power >> 1
+    first = np.int64((half + 1023) << 52).view(np.float64)
+    second = np.int64((power - half + 1023) << 52).view(np.float64)
+    return p * first * second
+
+
+@numba.njit(parallel=True, cache=True)
+def softmax_log_probabilities(features, weights, classes, class_counts, out):
+    """``out[t, r, j] = log softmax_j(W_r phi_t)`` over the classes ``classes[r, :class_counts[r]]``, -inf elsewhere.
+
+    ``features (n, D)``, ``weights (R, K, D)``, ``out (n, R, K)``. Samples are taken
+    ``_BLOCK`` at a time, class-major, so the exponentials vectorise.
     """
     num_samples, dim = features.shape
     num_rows, num_classes, _ = weights.shape
-    for t in numba.prange(num_samples):
-        for r in range(num_rows):
-            largest = -np.inf
-            for j in range(num_classes):
-                value = offsets[r, j]
-                for d in range(dim):
-                    value += weights[r, j, d] * features[t, d]
-                out[t, r, j] = value
-                largest = max(largest, value)
-            for j in range(num_classes):
-                out[t, r, j] -= largest
+    num_blocks = (num_samples + _BLOCK - 1) // _BLOCK
+    num_tasks = min(num_blocks, 64)
+    size = (num_blocks + num_tasks - 1) // num_tasks
+    for task in numba.prange(num_tasks):
+        phi = np.empty((dim, _BLOCK))
+        result = np.empty((num_rows, num_classes, _BLOCK))
+        log_norm = np.empty(_BLOCK)
+        norm = np.empty(_BLOCK)
+        for block in range(task * size, min(num_blocks, (task + 1) * size)):
+            start = block * _BLOCK
+            n = min(_BLOCK, num_samples - start)
+            for d in range(dim):
+                for b in range(n):
+                    phi[d, b] = features[start + b, d]
+            result[:] = -np.inf
+            for r in range(num_rows):
+                reached = class_counts[r]
+                logit = result[r]
+                for b in range(n):
+                    log_norm[b] = -np.inf
+                    norm[b] = 0.0
+                for a in range(reached):
+                    j = classes[r, a]
+                    for b in range(n):
+                        logit[j, b] = 0.0
+                    for d in range(dim):
+                        w = weights[r, j, d]
+                        for b in range(n):
+                            logit[j, b] += w * phi[d, b]
+                    for b in range(n):
+                        log_norm[b] = logit[j, b] if logit[j, b] > log_norm[b] else log_norm[b]  # vectorises, unlike max()
+                for a in range(reached):
+                    j = classes[r, a]
+                    for b in range(n):
+                        norm[b] += exp_nonpositive(logit[j, b] - log_norm[b])
+                for b in range(n):
+                    log_norm[b] += math.log(norm[b])
+                for a in range(reached):
+                    j = classes[r, a]
+                    for b in range(n):
+                        logit[j, b] -= log_norm[b]
+            for b in range(n):
+                for r in range(num_rows):
+                    for j in range(num_classes):
+                        out[start + b, r, j] = result[r, j, b]
 
 
-@numba.njit(parallel=True, cache=True)
-def normalise_softmax(log_probs, probs):
-    """Turn shifted logits and their exponentials ``(n, R, K)`` into log-probabilities and probabilities."""
-    num_samples, num_rows, num_classes = probs.shape
-    for t in numba.prange(num_samples):
-        for r in range(num_rows):
-            total = 0.0
-            for j in range(num_classes):
-                total += probs[t, r, j]
-            log_total, inverse = math.log(total), 1.0 / total
-            for j in range(num_classes):
-                log_probs[t, r, j] -= log_total
-                probs[t, r, j] *= inverse
+@numba.njit(parallel=True, cache=True, fastmath={"reassoc", "contract"})
+def softmax_newton_sums(
+    features, counts, weights, classes, class_counts, pairs, pair_columns, pair_counts, objective, gradient, moments
+):
+    """Sums over samples of the softmax regression's expected log-likelihood and its derivatives.
 
-
-@numba.njit(parallel=True, cache=True)
-def softmax_newton_terms(log_probs, probs, counts, free, pairs, objective, residual, curvature):
-    """Per-sample terms of the softmax regression's expected log-likelihood and its derivatives.
-
-    For counts ``(n, R, K)``: ``objective (C, R)`` accumulates sum_j counts log p over C
-    chunks of samples; ``residual (n, R, K)`` = counts - total p on free classes (the
-    gradient is residual^T phi); ``curvature (n, R, P)`` = total p_j (delta_jj2 - p_j2)
-    for the class pairs ``pairs (P, 2)`` with both classes free (the negative Hessian
-    block of a pair is curvature^T phi phi^T). ``free`` is 1.0 or 0.0 per (row, class).
+    For ``features (n, D)``, ``counts (n, R, K)`` and ``weights (R, K, D)``, row r
+    reaches the classes ``classes[r, :class_counts[r]]`` (the others have probability
+    0 and count 0). Over chunk c of the samples, ``objective[c, r]`` receives
+    sum_n sum_j counts log p, ``gradient[c, r, j]`` sum_n (counts_j - total p_j) phi
+    and ``moments[c, r, column]`` sum_n total p_j (delta_jj2 - p_j2) phi phi^T (its
+    D(D+1)/2 products in ``torch.triu_indices`` order) for the class pairs
+    ``pairs[r, :pair_counts[r]]`` (positions in ``classes[r]``), each in the column
+    ``pair_columns[r, i]``; everything else is zero. Samples are taken ``_BLOCK`` at
+    a time, class-major; sums may be reassociated (round-off only).
     """
-    num_samples, num_rows, num_classes = probs.shape
+    num_samples, dim = features.shape
+    num_rows = weights.shape[0]
+    width = classes.shape[1]
     num_chunks = objective.shape[0]
+    num_products = moments.shape[-1]
     size = (num_samples + num_chunks - 1) // num_chunks
     for c in numba.prange(num_chunks):
-        for r in range(num_rows):
-            accumulated = 0.0
-            for t in range(c * size, min(num_samples, (c + 1) * size)):
-                total = 0.0
-                for j in range(num_classes):
-                    count = counts[t, r, j]
-                    total += count
-                    accumulated += count * log_probs[t, r, j] if count > 0.0 else 0.0
-                for j in range(num_classes):
-                    residual[t, r, j] = free[r, j] * (counts[t, r, j] - total * probs[t, r, j])
-                for q in range(pairs.shape[0]):
-                    j, j2 = pairs[q, 0], pairs[q, 1]
-                    same = 1.0 if j == j2 else 0.0
-                    curvature[t, r, q] = free[r, j] * free[r, j2] * total * probs[t, r, j] * (same - probs[t, r, j2])
-            objective[c, r] += accumulated
+        phi = np.empty((dim, _BLOCK))
+        products = np.empty((num_products, _BLOCK))
+        count = np.empty((width, _BLOCK))
+        logit = np.empty((width, _BLOCK))
+        prob = np.empty((width, _BLOCK))
+        total = np.empty(_BLOCK)
+        log_norm = np.empty(_BLOCK)
+        scratch = np.empty(_BLOCK)
+        objective[c] = 0.0
+        gradient[c] = 0.0
+        moments[c] = 0.0
+        stop = min(num_samples, (c + 1) * size)
+        for start in range(c * size, stop, _BLOCK):
+            n = min(_BLOCK, stop - start)
+            for d in range(dim):
+                for b in range(n):
+                    phi[d, b] = features[start + b, d]
+            e = 0
+            for d in range(dim):
+                for d2 in range(d, dim):
+                    for b in range(n):
+                        products[e, b] = phi[d, b] * phi[d2, b]
+                    e += 1
+            for r in range(num_rows):
+                reached = class_counts[r]
+                for b in range(n):
+                    total[b] = 0.0
+                    log_norm[b] = -np.inf
+                # Logits, their maximum and the total count of every sample.
+                for a in range(reached):
+                    j = classes[r, a]
+                    for b in range(n):
+                        count[a, b] = counts[start + b, r, j]
+                        total[b] += count[a, b]
+                        logit[a, b] = 0.0
+                    for d in range(dim):
+                        w = weights[r, j, d]
+                        for b in range(n):
+                            logit[a, b] += w * phi[d, b]
+                    for b in range(n):
+                        log_norm[b] = logit[a, b] if logit[a, b] > log_norm[b] else log_norm[b]  # vectorises, unlike max()
+                for b in range(n):
+                    scratch[b] = 0.0
+                for a in range(reached):
+                    for b in range(n):
+                        prob[a, b] = exp_nonpositive(logit[a, b] - log_norm[b])
+                        scratch[b] += prob[a, b]
+                for b in range(n):
+                    log_norm[b] += math.log(scratch[b])
+                    scratch[b] = 1.0 / scratch[b]
+                accumulated = 0.0
+                for a in range(reached):
+                    j = classes[r, a]
+                    for b in range(n):
+                        prob[a, b] *= scratch[b]
+                        accumulated += count[a, b] * (logit[a, b] - log_norm[b])
+                    for b in range(n):
+                        count[a, b] -= total[b] * prob[a, b]  # the residual
+                    for d in range(dim):
+                        g = 0.0
+                        for b in range(n):
+                            g += count[a, b] * phi[d, b]
+                        gradient[c, r, j, d] += g
+                objective[c, r] += accumulated
+                for i in range(pair_counts[r]):
+                    a, a2 = pairs[r, i, 0], pairs[r, i, 1]
+                    same = 1.0 if a == a2 else 0.0
+                    for b in range(n):
+                        scratch[b] = total[b] * prob[a, b] * (same - prob[a2, b])
+                    column = pair_columns[r, i]
+                    for e in range(num_products):
+                        h = 0.0
+                        for b in range(n):
+                            h += scratch[b] * products[e, b]
+                        moments[c, r, column, e] += h
 
 
 @numba.njit(parallel=True, cache=True)
@@ -230,3 +359,58 @@ def whitened_residual_log_density(regressors, inputs, targets, whitening, consta
                         value += whitening[k, i, c] * z[n, c]
                     squares += value * value
                 out[n, t, k] = constant[k] - 0.5 * squares
+
+
+@numba.njit(parallel=True, cache=True, fastmath={"reassoc", "contract"})
+def weighted_stacked_moments(regressors, inputs, targets, shift, weights, mask, out):
+    """``out[c, k]`` = sum over chunk c of the valid steps of ``weights[n, t, k] z z^T`` (``(C, K, q, q)``).
+
+    ``z = [regressors, inputs, 1, targets] - shift`` (``shift (q,)`` zero at the
+    constant) of ``regressors (N, T, a)``, ``inputs (N, T, b)``, ``targets (N, T, m)``,
+    strided views allowed; ``mask (N, T)`` marks the valid steps. The chunks split
+    blocks of ``_BLOCK`` steps of all chains, so one long chain is shared out too;
+    within a block the loops run over its steps (class-major), and sums may be
+    reassociated (round-off only).
+    """
+    num_chains, num_steps, dim_a = regressors.shape
+    dim_b, dim_m = inputs.shape[2], targets.shape[2]
+    num_chunks, num_components, q, _ = out.shape
+    blocks_per_chain = (num_steps + _BLOCK - 1) // _BLOCK
+    num_blocks = num_chains * blocks_per_chain
+    size = (num_blocks + num_chunks - 1) // num_chunks
+    for c in numba.prange(num_chunks):
+        z = np.empty((q, _BLOCK))
+        weighted = np.empty((num_components, q, _BLOCK))
+        sums = np.zeros((num_components, q, q))
+        for block in range(c * size, min(num_blocks, (c + 1) * size)):
+            n = block // blocks_per_chain
+            start = (block - n * blocks_per_chain) * _BLOCK
+            count = min(_BLOCK, num_steps - start)
+            for i in range(dim_a):
+                for b in range(count):
+                    z[i, b] = regressors[n, start + b, i] - shift[i]
+            for i in range(dim_b):
+                for b in range(count):
+                    z[dim_a + i, b] = inputs[n, start + b, i] - shift[dim_a + i]
+            for b in range(count):
+                z[dim_a + dim_b, b] = 1.0
+            for i in range(dim_m):
+                for b in range(count):
+                    z[dim_a + dim_b + 1 + i, b] = targets[n, start + b, i] - shift[dim_a + dim_b + 1 + i]
+            for k in range(num_components):
+                for b in range(count):
+                    weighted[k, 0, b] = weights[n, start + b, k] if mask[n, start + b] else 0.0
+                for i in range(q - 1, -1, -1):  # the weight itself is overwritten last
+                    for b in range(count):
+                        weighted[k, i, b] = weighted[k, 0, b] * z[i, b]
+                for i in range(q):
+                    for i2 in range(i, q):
+                        total = 0.0
+                        for b in range(count):
+                            total += weighted[k, i, b] * z[i2, b]
+                        sums[k, i, i2] += total
+        for k in range(num_components):
+            for i in range(q):
+                for i2 in range(i, q):
+                    out[c, k, i, i2] = sums[k, i, i2]
+                    out[c, k, i2, i] = sums[k, i, i2]

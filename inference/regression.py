@@ -21,6 +21,8 @@ from .dispatch import use_compiled
 
 # Second moments accumulate over at most this many samples at a time (memory bound).
 _CHUNK = 1 << 16
+# The compiled second moments are summed over this many chunks of steps (one per task).
+_MOMENT_CHUNKS = 16
 
 
 class LinearGaussianFit(NamedTuple):
@@ -51,12 +53,58 @@ def weighted_linear_regression(
         precision: ``(p,)`` prior precision of each regressor's coefficients (ridge).
         scale: ``(m, m)`` positive-definite inverse-Wishart scale (covariance floor times weight).
     """
-    dtype = inputs.dtype
-    num_inputs = inputs.shape[1]
     # Centre globally first so that the per-component sums below do not cancel.
     x_shift, y_shift = inputs.mean(0), targets.mean(0)
     stacked = torch.cat([inputs - x_shift, inputs.new_ones(inputs.shape[0], 1), targets - y_shift], -1)
-    moments = _weighted_second_moments(stacked, weights)  # (K, q, q)
+    return _fit_from_moments(_weighted_second_moments(stacked, weights), x_shift, y_shift, precision, scale)
+
+
+def padded_weighted_linear_regression(
+    regressors: Tensor,
+    inputs: Tensor,
+    targets: Tensor,
+    weights: Tensor,
+    mask: Tensor,
+    precision: Tensor,
+    scale: Tensor,
+    shift: Tensor,
+) -> LinearGaussianFit:
+    """:func:`weighted_linear_regression` of the valid steps of padded chains, without gathering them.
+
+    The regressors of the fit are ``[regressors, inputs]``. Float64 CPU tensors outside
+    autograd take a compiled kernel that reads the strided columns in place.
+
+    Args:
+        regressors: ``(N, T, a)``; inputs: ``(N, T, b)``; targets: ``(N, T, m)``.
+        weights: ``(N, T, K)`` weight of every step for every component.
+        mask: ``(N, T)`` valid steps (the others are left out, whatever their weights).
+        precision: ``(a + b,)``; scale: ``(m, m)``, as in :func:`weighted_linear_regression`.
+        shift: ``(a + b + m,)`` centre of the columns ``[regressors, inputs, targets]``; the
+            fit does not depend on it, but sums about the data's mean do not cancel.
+    """
+    num_inputs = regressors.shape[-1] + inputs.shape[-1]
+    x_shift, y_shift = shift[:num_inputs], shift[num_inputs:]
+    centre = torch.cat([x_shift, shift.new_zeros(1), y_shift])
+    if use_compiled(mask.numel(), regressors, inputs, targets, weights, shift):
+        from .kernels import use_torch_threads, weighted_stacked_moments
+
+        moments = regressors.new_empty(_MOMENT_CHUNKS, weights.shape[-1], centre.shape[0], centre.shape[0])
+        use_torch_threads()
+        weighted_stacked_moments(
+            regressors.numpy(), inputs.numpy(), targets.numpy(), centre.numpy(), weights.numpy(), mask.numpy(), moments.numpy()
+        )
+        moments = moments.sum(0)
+    else:
+        columns = torch.cat([regressors, inputs, regressors.new_ones(*regressors.shape[:-1], 1), targets], -1) - centre
+        valid_weights = torch.where(mask[..., None], weights, torch.zeros_like(weights))
+        moments = _weighted_second_moments(columns.reshape(-1, centre.shape[0]), valid_weights.reshape(-1, weights.shape[-1]).T)
+    return _fit_from_moments(moments, x_shift, y_shift, precision, scale)
+
+
+def _fit_from_moments(moments: Tensor, x_shift: Tensor, y_shift: Tensor, precision: Tensor, scale: Tensor) -> LinearGaussianFit:
+    """The MAP fit from ``moments (K, q, q)`` = sum_n w_kn z_n z_n^T of ``z = [x - x_shift, 1, y - y_shift]``."""
+    dtype = moments.dtype
+    num_inputs = x_shift.shape[0]
     total = moments[:, num_inputs, num_inputs]
     safe_total = total.clamp_min(torch.finfo(dtype).tiny)
     sums = moments[:, num_inputs]  # (K, q): weighted sums of every column

@@ -19,10 +19,8 @@ from .dispatch import use_compiled
 
 # Rows of the Hessian accumulate over at most this many samples at a time (memory bound).
 _CHUNK = 1 << 16
-# The compiled Newton statistics are summed over this many chunks of samples (one per task)...
+# The compiled Newton statistics are summed over this many chunks of samples (one per task).
 _KERNEL_CHUNKS = 16
-# ... within blocks of samples whose per-sample terms hold about this many numbers.
-_KERNEL_CHUNK_ELEMENTS = 1 << 20
 
 
 class SoftmaxFit(NamedTuple):
@@ -71,30 +69,16 @@ def masked_log_softmax(logits: Tensor, allowed: Tensor | None) -> Tensor:
     return torch.log_softmax(logits.masked_fill(~allowed, -torch.inf), -1)
 
 
-def _compiled_softmax(features: Tensor, weights: Tensor, allowed: Tensor | None) -> tuple[Tensor, Tensor]:
-    """``(n, R, K)`` log-probabilities and probabilities by the compiled kernels.
-
-    The exponentials are taken by torch (vectorised) between two compiled passes.
-    """
-    from .kernels import normalise_softmax, shifted_logits, use_torch_threads
-
-    offsets = weights.new_zeros(weights.shape[:2])
-    if allowed is not None:
-        offsets = offsets.masked_fill(~allowed, -torch.inf)
-    log_probs = features.new_empty(features.shape[0], *weights.shape[:2])
-    use_torch_threads()
-    shifted_logits(features.contiguous().numpy(), weights.contiguous().numpy(), offsets.numpy(), log_probs.numpy())
-    probs = torch.exp(log_probs)
-    normalise_softmax(log_probs.numpy(), probs.numpy())
-    return log_probs, probs
-
-
 def _compiled_log_probabilities(features: Tensor, weights: Tensor, allowed: Tensor | None) -> Tensor:
-    """:func:`_compiled_softmax`'s log-probabilities, computed in chunks of samples that stay in cache."""
+    """:func:`softmax_log_probabilities` by one compiled pass (:func:`inference.kernels.softmax_log_probabilities`)."""
+    from .kernels import softmax_log_probabilities as kernel, use_torch_threads
+
+    if allowed is None:
+        allowed = torch.ones(weights.shape[:2], dtype=torch.bool, device=weights.device)
+    classes, class_counts = _reached_classes(allowed.expand(weights.shape[:2]))
     out = features.new_empty(features.shape[0], *weights.shape[:2])
-    chunk = max(256, _KERNEL_CHUNK_ELEMENTS // weights.shape[:2].numel())
-    for start in range(0, features.shape[0], chunk):
-        out[start : start + chunk] = _compiled_softmax(features[start : start + chunk], weights, allowed)[0]
+    use_torch_threads()
+    kernel(features.numpy(), weights.contiguous().numpy(), classes.numpy(), class_counts.numpy(), out.numpy())
     return out
 
 
@@ -185,39 +169,45 @@ def _newton_statistics(weights: Tensor, features: Tensor, counts: Tensor, allowe
 
 
 def _compiled_newton_statistics(weights, features, counts, allowed, free) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`_newton_statistics` by the compiled kernels, in chunks of samples that stay in cache.
+    """:func:`_newton_statistics` by one compiled pass over the samples (:func:`inference.kernels.softmax_newton_sums`).
 
-    Per chunk, the kernels give the per-sample residuals and curvatures; the gradient
-    and the pair blocks of the Hessian are then matrix products with phi and phi phi^T.
+    The pass sums the objective, the gradient and the pair blocks of the Hessian
+    per chunk of samples, without per-sample intermediate arrays.
     """
-    from .kernels import softmax_newton_terms
+    from .kernels import softmax_newton_sums, use_torch_threads
 
     num_rows, num_classes, dim = weights.shape
-    pairs = torch.triu_indices(num_classes, num_classes).T.contiguous()
-    objective = features.new_zeros(_KERNEL_CHUNKS, num_rows)
-    gradient = features.new_zeros(num_rows * num_classes, dim)
-    moments = features.new_zeros(num_rows * pairs.shape[0], dim * (dim + 1) // 2)
-    free_np, pairs_np = free.to(features.dtype).numpy(), pairs.numpy()
-    # Chunks of samples whose per-sample terms (R (K + P) numbers each) stay near 8 MB.
-    chunk = max(256, _KERNEL_CHUNK_ELEMENTS // (num_rows * (num_classes + pairs.shape[0])))
-    for start in range(0, features.shape[0], chunk):
-        phi, chunk_counts = features[start : start + chunk], counts[start : start + chunk]
-        log_probs, probs = _compiled_softmax(phi, weights, allowed)
-        residual = torch.empty_like(probs)
-        curvature = phi.new_empty(phi.shape[0], num_rows, pairs.shape[0])
-        softmax_newton_terms(
-            log_probs.numpy(), probs.numpy(), chunk_counts.numpy(), free_np, pairs_np,
-            objective.numpy(), residual.numpy(), curvature.numpy(),
-        )
-        gradient += residual.reshape(phi.shape[0], -1).T @ phi
-        moments += curvature.reshape(phi.shape[0], -1).T @ _feature_products(phi)
-    moments = moments.reshape(num_rows, pairs.shape[0], -1)
-    return objective.sum(0), gradient.reshape(num_rows, num_classes, dim), _hessian_from_pair_moments(moments, num_classes, dim)
+    layout = [x.numpy() for x in (*_reached_classes(allowed), *_free_pairs(allowed, free))]
+    objective = features.new_empty(_KERNEL_CHUNKS, num_rows)
+    gradient = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes, dim)
+    moments = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes * (num_classes + 1) // 2, dim * (dim + 1) // 2)
+    use_torch_threads()
+    softmax_newton_sums(
+        features.numpy(), counts.numpy(), weights.contiguous().numpy(), *layout,
+        objective.numpy(), gradient.numpy(), moments.numpy(),
+    )
+    return objective.sum(0), gradient.sum(0), _hessian_from_pair_moments(moments.sum(0), num_classes, dim)
 
 
-def _feature_products(features: Tensor) -> Tensor:
-    """``(n, D(D+1)/2)`` products phi_d phi_d2 for d <= d2 (in ``torch.triu_indices`` order)."""
-    return torch.cat([features[:, d:] * features[:, d : d + 1] for d in range(features.shape[1])], -1)
+def _reached_classes(allowed: Tensor) -> tuple[Tensor, Tensor]:
+    """``(R, K)`` each row's allowed classes first, and their number ``(R,)`` (what the kernels loop over)."""
+    return torch.argsort((~allowed).to(torch.int8), dim=1, stable=True), allowed.sum(1)
+
+
+def _free_pairs(allowed: Tensor, free: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The pairs j <= j2 of free classes of each row, for the Newton kernel's Hessian blocks.
+
+    Returns ``pairs (R, P, 2)`` with each row's pairs first, as positions in its
+    :func:`_reached_classes` list, ``pair_columns (R, P)`` their index among all pairs
+    in ``torch.triu_indices`` order, and their number ``(R,)``.
+    """
+    num_classes = allowed.shape[1]
+    position = allowed.long().cumsum(1) - 1  # of each allowed class in its row's list
+    first, second = torch.triu_indices(num_classes, num_classes, device=allowed.device)
+    pair_free = free[:, first] & free[:, second]
+    pair_columns = torch.argsort((~pair_free).to(torch.int8), dim=1, stable=True)
+    pairs = torch.stack([position.gather(1, first[pair_columns]), position.gather(1, second[pair_columns])], -1)
+    return pairs.contiguous(), pair_columns, pair_free.sum(1)
 
 
 def _hessian_from_pair_moments(moments: Tensor, num_classes: int, dim: int) -> Tensor:

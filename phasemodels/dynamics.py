@@ -10,7 +10,8 @@ import math
 import torch
 from torch import Tensor, nn
 
-from inference import linear_gaussian_log_prior, weighted_linear_regression, whitened_residual_log_density
+from inference import linear_gaussian_log_prior, whitened_residual_log_density
+from inference.regression import padded_weighted_linear_regression
 
 
 def linear_gaussian_log_density(
@@ -79,12 +80,13 @@ class LinearGaussianDynamics(nn.Module):
             self.transition_matrix, self.input_matrix, self.scale_tril, data.state, data.wrench, data.increment
         )
 
-    def m_step(self, data, weights: Tensor) -> None:
-        """Closed-form MAP update from the valid steps of ``data`` and phase ``weights (K, n)``."""
-        regressors, increments = self._regression_data(data)
-        fit = weighted_linear_regression(regressors, increments, weights, self.prior_precision, self.prior_scale)
+    def m_step(self, data, gamma: Tensor) -> None:
+        """Closed-form MAP update from the valid steps of ``data`` and phase posteriors ``gamma (N, T, K)``."""
+        fit = padded_weighted_linear_regression(
+            data.state, data.wrench, data.increment, gamma, data.mask, self.prior_precision, self.prior_scale, data.step_means
+        )
         m = self.state_dim
-        eye = torch.eye(m, dtype=regressors.dtype, device=regressors.device)
+        eye = torch.eye(m, dtype=gamma.dtype, device=gamma.device)
         self.transition_matrix = eye + fit.coefficients[:, :, :m]
         self.input_matrix = torch.cat([fit.coefficients[:, :, m:], fit.intercepts[:, :, None]], -1)
         self.scale_tril = torch.linalg.cholesky(fit.covariances)

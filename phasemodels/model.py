@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Sequence
 
 import numpy as np
@@ -53,6 +54,17 @@ class PreparedData:
     def transition_mask(self) -> Tensor:
         """``(N, T - 1)`` valid transitions (into steps 1 .. T - 1)."""
         return self.batch.mask[:, 1:]
+
+    @cached_property
+    def transition_features(self) -> Tensor:
+        """``(N, T - 1, D)`` features of the steps transitions go into, contiguous (flattened without a copy)."""
+        return self.features[:, 1:].contiguous()
+
+    @cached_property
+    def step_means(self) -> Tensor:
+        """``(m + w + m,)`` means of ``state``, ``wrench`` and ``increment`` over the valid steps."""
+        mask = self.mask
+        return torch.cat([self.state[mask].mean(0), self.wrench[mask].mean(0), self.increment[mask].mean(0)])
 
 
 class InputDrivenARHMM(nn.Module):
@@ -244,19 +256,25 @@ class InputDrivenARHMM(nn.Module):
         early = [value for value, c in zip(likelihoods, self.emissions) if c.observed_early]
         return HMMPotentials(
             self.transitions.log_initial(data.features[:, 0]),
-            self.transitions.log_transition(data.features[:, 1:]),
+            self.transitions.log_transition(data.transition_features),
             sum(likelihoods),
             data.mask,
             sum(early) if early else None,
         )
 
     def m_step(self, data: PreparedData, posterior: Posterior) -> None:
-        """Closed-form dynamics update and Newton transition update from the posteriors."""
-        mask, tmask = data.mask, data.transition_mask
-        weights = posterior.gamma[mask].T
+        """Closed-form dynamics update and Newton transition update from the posteriors.
+
+        The posteriors are zero on padded steps (as :mod:`inference` returns them), so the
+        transition update takes every step of the batch: padding adds exact zeros.
+        """
         for component in self.emissions:
-            component.m_step(data, weights)
-        self.transitions.m_step(data.features[:, 0], posterior.gamma[:, 0], data.features[:, 1:][tmask], posterior.xi[tmask])
+            component.m_step(data, posterior.gamma)
+        features = data.transition_features
+        self.transitions.m_step(
+            data.features[:, 0], posterior.gamma[:, 0], features.reshape(-1, features.shape[-1]),
+            posterior.xi.reshape(-1, *posterior.xi.shape[-2:]),
+        )
 
     def log_prior(self) -> Tensor:
         """Log prior density of all parameters (what EM adds to the log-likelihood)."""

@@ -65,7 +65,8 @@ class SoftmaxTransitions(nn.Module):
 
         Args:
             initial_features: ``(N, D)`` phi of each first sample; initial_counts ``(N, K)`` its gamma.
-            features: ``(n, D)`` phi of each transition step; counts ``(n, K, K)`` its xi.
+            features: ``(n, D)`` phi of each transition step; counts ``(n, K, K)`` its xi (steps
+                with zero counts, such as padding, add nothing).
         """
         k = self.num_phases
         reference0 = torch.zeros(1, dtype=torch.long, device=features.device)

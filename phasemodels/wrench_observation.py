@@ -99,8 +99,8 @@ class WrenchObservation(nn.Module):
         normal = torch.distributions.MultivariateNormal(self.mean, scale_tril=self.scale_tril, validate_args=False)
         return normal.log_prob(coordinates[..., None, :]) + log_jacobian[..., None]
 
-    def m_step(self, data, weights: Tensor) -> None:
-        """Weighted mean and (floored) covariance of c(w) from phase ``weights (K, n)``.
+    def m_step(self, data, gamma: Tensor) -> None:
+        """Weighted mean and (floored) covariance of c(w) from phase posteriors ``gamma (N, T, K)``.
 
         With ``min_std`` the eigenvalues of the MAP covariance are raised to
         ``min_std ** 2``: the objective, ``-W/2 (log|L| + tr(L^-1 S))`` in the covariance
@@ -110,7 +110,7 @@ class WrenchObservation(nn.Module):
         """
         wrench, _ = self.contact_coordinates(data.wrench[data.mask])
         no_inputs = wrench[:, :0]
-        fit = weighted_linear_regression(no_inputs, wrench, weights, no_inputs.new_zeros(0), self.prior_scale)
+        fit = weighted_linear_regression(no_inputs, wrench, gamma[data.mask].T, no_inputs.new_zeros(0), self.prior_scale)
         self.mean = fit.intercepts
         covariance = fit.covariances
         if self.min_std > 0:

@@ -96,3 +96,40 @@ def test_kernel_smoother_is_exact_when_transition_potentials_overflow():
     torch.testing.assert_close(kernel.log_likelihood, scan.log_likelihood, rtol=1e-12, atol=1e-10)
     torch.testing.assert_close(kernel.gamma, scan.gamma, rtol=0, atol=1e-10)
     torch.testing.assert_close(kernel.xi, scan.xi, rtol=0, atol=1e-10)
+
+
+def test_vectorised_exponential_is_within_an_ulp_of_the_c_library():
+    import math
+
+    import numpy as np
+
+    from inference.kernels import exp_nonpositive
+
+    values = np.concatenate([-np.random.default_rng(4).uniform(0, 30, 2000), np.linspace(-746, 0, 2001)])
+    for x in values:
+        assert abs(exp_nonpositive(x) - math.exp(x)) <= 2.3e-16 * math.exp(x) + 5e-324
+    assert exp_nonpositive(0.0) == 1.0
+    assert exp_nonpositive(-np.inf) == 0.0 and exp_nonpositive(-800.0) == 0.0
+    assert math.isnan(exp_nonpositive(np.nan))
+
+
+def test_padded_regression_matches_the_regression_of_the_gathered_valid_steps():
+    from inference.regression import padded_weighted_linear_regression
+
+    generator = torch.Generator().manual_seed(5)
+    samples = 10 + torch.randn(3, 41, 8, generator=generator)
+    regressors, inputs, targets = samples[:, :-1, :3], samples[:, :-1, 3:5], samples[:, 1:, 5:]  # strided views
+    mask = torch.arange(40)[None] < torch.tensor([40, 25, 7])[:, None]
+    weights = torch.rand(3, 40, 4, generator=generator)
+    weights[~mask] = torch.nan  # padding is left out, whatever its weights
+    precision, scale = torch.rand(5, generator=generator), 0.1 * torch.eye(3)
+    shift = torch.cat([regressors[mask].mean(0), inputs[mask].mean(0), targets[mask].mean(0)])
+    compiled = padded_weighted_linear_regression(regressors, inputs, targets, weights, mask, precision, scale, shift)
+    torch_path = padded_weighted_linear_regression(
+        regressors, inputs, targets, weights.clone().requires_grad_(), mask, precision, scale, shift
+    )
+    stacked = torch.cat([regressors[mask], inputs[mask]], -1)
+    gathered = inference.weighted_linear_regression(stacked, targets[mask], weights[mask].T, precision, scale)
+    for value, reference, direct in zip(compiled, torch_path, gathered):
+        torch.testing.assert_close(value, reference.detach(), rtol=1e-11, atol=1e-12)
+        torch.testing.assert_close(value, direct, rtol=1e-11, atol=1e-12)
