@@ -11,11 +11,20 @@ throughput (steps x K^2 per second) at T = 10^6; and, with --robustness, for
 accuracy after the best label permutation.
 
     python benchmarks/em.py [--demos 50] [--steps 20000] [--phases 3 6 10] [--robustness]
+
+Torch is asked to back large tensors with transparent huge pages
+(``THP_MEM_ALLOC_ENABLE=1``, unless set otherwise): at 10^6 steps every EM
+iteration allocates several tensors of tens of MB, whose first-touch page faults
+then cost about half as much. The JSON reports the setting.
 """
 
 import argparse
 import json
+import os
 import time
+
+# Read by torch at its first allocation, so set before torch is imported.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 import numpy as np
 import torch
@@ -50,7 +59,8 @@ def main() -> None:
     parser.add_argument("--phases", type=int, nargs="*", default=[3, 6, 10], help="K to time (none: skip the timing)")
     parser.add_argument("--robustness", action="store_true")
     args = parser.parse_args()
-    report = {"threads": torch.get_num_threads(), "demos": args.demos, "steps_per_demo": args.steps}
+    report = {"threads": torch.get_num_threads(), "THP_MEM_ALLOC_ENABLE": os.environ["THP_MEM_ALLOC_ENABLE"],
+              "demos": args.demos, "steps_per_demo": args.steps}
     start = time.perf_counter()
     demos = sample_demonstrations(reference_model(3), args.demos, args.steps + 1, seed=0)
     report["sampling_seconds"] = round(time.perf_counter() - start, 2)

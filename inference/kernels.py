@@ -42,7 +42,7 @@ def use_torch_threads() -> None:
 
 @numba.njit(parallel=True, cache=True)
 def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, gamma, xi, log_norm):
-    """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` and ``log_norm (N,)``.
+    """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding) and ``log_norm (N,)``.
 
     ``transition`` holds exp(log transition) (in [0, 1] for normalised transitions);
     the initial and likelihood terms come in log space and are shifted by their
@@ -53,6 +53,8 @@ def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, ga
     num_chains, _, num_states = log_likelihood.shape
     for n in numba.prange(num_chains):
         length = lengths[n]
+        gamma[n, length:] = 0.0  # padding; the caller need not clear the outputs
+        xi[n, max(length - 1, 0):] = 0.0
         alpha = np.empty((length, num_states))
         norms = np.empty(length)
         failed = False
@@ -330,35 +332,56 @@ def softmax_newton_sums(
                         moments[c, r, column, e] += h
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, fastmath={"contract"})
 def whitened_residual_log_density(regressors, inputs, targets, whitening, constant, out):
     """``out[n, t, k] = constant[k] - |G_k z_nt|^2 / 2`` with ``z = [regressors, inputs, 1, targets]``.
 
     ``regressors (N, T, a)``, ``inputs (N, T, b)``, ``targets (N, T, m)`` may be strided
     views; ``whitening (K, m, a + b + 1 + m)`` maps z to a whitened residual. This is a
-    linear-Gaussian log density without concatenating its columns.
+    linear-Gaussian log density without concatenating its columns. Steps are taken
+    ``_BLOCK`` at a time (blocks of all chains shared out among the threads), column-major,
+    so the loops over them vectorise.
     """
     num_chains, num_steps, dim_a = regressors.shape
     dim_b, dim_m = inputs.shape[2], targets.shape[2]
-    num_components, rows = whitening.shape[0], whitening.shape[1]
-    z = np.empty((num_chains, dim_a + dim_b + 1 + dim_m))
-    for n in numba.prange(num_chains):
-        for t in range(num_steps):
+    num_components, rows, width = whitening.shape
+    blocks_per_chain = (num_steps + _BLOCK - 1) // _BLOCK
+    num_blocks = num_chains * blocks_per_chain
+    num_tasks = min(num_blocks, 64)
+    size = (num_blocks + num_tasks - 1) // num_tasks
+    for task in numba.prange(num_tasks):
+        z = np.empty((width, _BLOCK))
+        value = np.empty(_BLOCK)
+        squares = np.empty(_BLOCK)
+        for block in range(task * size, min(num_blocks, (task + 1) * size)):
+            n = block // blocks_per_chain
+            start = (block - n * blocks_per_chain) * _BLOCK
+            count = min(_BLOCK, num_steps - start)
             for c in range(dim_a):
-                z[n, c] = regressors[n, t, c]
+                for b in range(count):
+                    z[c, b] = regressors[n, start + b, c]
             for c in range(dim_b):
-                z[n, dim_a + c] = inputs[n, t, c]
-            z[n, dim_a + dim_b] = 1.0
+                for b in range(count):
+                    z[dim_a + c, b] = inputs[n, start + b, c]
+            for b in range(count):
+                z[dim_a + dim_b, b] = 1.0
             for c in range(dim_m):
-                z[n, dim_a + dim_b + 1 + c] = targets[n, t, c]
+                for b in range(count):
+                    z[dim_a + dim_b + 1 + c, b] = targets[n, start + b, c]
             for k in range(num_components):
-                squares = 0.0
+                for b in range(count):
+                    squares[b] = 0.0
                 for i in range(rows):
-                    value = 0.0
-                    for c in range(z.shape[1]):
-                        value += whitening[k, i, c] * z[n, c]
-                    squares += value * value
-                out[n, t, k] = constant[k] - 0.5 * squares
+                    for b in range(count):
+                        value[b] = 0.0
+                    for c in range(width):
+                        w = whitening[k, i, c]
+                        for b in range(count):
+                            value[b] += w * z[c, b]
+                    for b in range(count):
+                        squares[b] += value[b] * value[b]
+                for b in range(count):
+                    out[n, start + b, k] = constant[k] - 0.5 * squares[b]
 
 
 @numba.njit(parallel=True, cache=True, fastmath={"reassoc", "contract"})

@@ -138,8 +138,8 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
     # step's largest, since the state is then refilled from the dominant one at a
     # cost no larger than that; with structural zeros (ordered phases) it is not, so
     # the kernel marks such chains, and any whose normaliser underflows, for log space.
-    gamma = torch.zeros_like(log_likelihood)
-    xi = torch.zeros_like(log_transition)
+    gamma = torch.empty_like(log_likelihood)  # the kernel writes every entry
+    xi = torch.empty_like(log_transition)
     total = torch.empty_like(log_initial[:, 0])
     transition = torch.exp(log_transition)  # vectorised; normalised transitions cannot overflow
     use_torch_threads()
