@@ -5,7 +5,7 @@ potentials (:class:`HMMPotentials`) and weighted M-steps, and receive posteriors
 """
 
 from .em import EMModel, EMResult, fit_em, reseed_dead_phases
-from .kmeans import KMeansResult, kmeans
+from .kmeans import KMeansResult, kmeans, ordered_kmeans
 from .messages import filter_predict, filter_update, forward_backward, forward_filter, log_partition, most_likely_path
 from .online import OnlineModel, PhaseFilter
 from .queries import filtered, posterior, viterbi
@@ -49,6 +49,7 @@ __all__ = [
     "log_partition",
     "masked_log_softmax",
     "most_likely_path",
+    "ordered_kmeans",
     "posterior",
     "reseed_dead_phases",
     "run_jobs",

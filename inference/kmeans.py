@@ -1,4 +1,5 @@
-"""k-means with k-means++ seeding, used to initialise EM from per-step features."""
+"""k-means for initialising EM from per-step features: k-means++ seeding, and an ordered
+(segmental) variant whose clusters follow each other in time, for left-to-right models."""
 
 from __future__ import annotations
 
@@ -6,6 +7,9 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from .messages import most_likely_path
+from .potentials import HMMPotentials
 
 
 class KMeansResult(NamedTuple):
@@ -42,6 +46,51 @@ def kmeans(points: Tensor, num_clusters: int, generator: torch.Generator, max_it
         labels = new_labels
     inertia = float(torch.cdist(points, centres).square().gather(1, labels[:, None]).sum())
     return KMeansResult(centres, labels, inertia)
+
+
+def ordered_kmeans(
+    points: Tensor, mask: Tensor, num_clusters: int, generator: torch.Generator, max_iter: int = 50
+) -> Tensor:
+    """Segmental k-means: ``(N, T)`` labels that never decrease in time along any sequence.
+
+    Each of the ``N`` sequences of ``points (N, T, D)`` (valid steps ``mask (N, T)``, a
+    prefix) is cut into contiguous segments, cluster 0 first; a cluster may be
+    skipped. The algorithm alternates the best such labelling of every sequence for
+    the current centres (a left-to-right Viterbi pass on squared distances) with the
+    centres as the means of their points, until the labels stop changing. It starts
+    from cuts halfway between equal shares of every sequence and cuts drawn at random
+    by ``generator``, so restarts differ. Plain k-means ignores time and lumps
+    look-alike steps from different parts of a task (resting at the start of a
+    segment and a static push at its end); the order keeps them apart.
+
+    Padded steps get label -1. The caller standardises the features.
+    """
+    num_sequences, num_steps, _ = points.shape
+    lengths = mask.sum(-1)
+    if int(lengths.min()) < num_clusters:
+        raise ValueError(f"ordered k-means needs at least {num_clusters} steps in every sequence, got {int(lengths.min())}")
+    progress = torch.arange(num_steps, device=points.device, dtype=points.dtype)[None] / lengths[:, None]
+    drawn = torch.rand(num_sequences, num_clusters - 1, generator=generator, dtype=points.dtype, device=generator.device)
+    even = torch.arange(1, num_clusters, dtype=points.dtype) / num_clusters
+    cuts = (0.5 * even + 0.5 * drawn.sort(-1).values).to(points.device)
+    labels = (progress[:, :, None] >= cuts[:, None, :]).sum(-1)
+    allowed = torch.ones(num_clusters, num_clusters, dtype=torch.bool, device=points.device).triu()
+    log_transition = torch.zeros((), dtype=points.dtype, device=points.device).masked_fill(~allowed, -torch.inf)
+    log_transition = log_transition.expand(num_sequences, max(num_steps - 1, 0), num_clusters, num_clusters)
+    log_initial = points.new_zeros(num_sequences, num_clusters)
+    centres = points.new_zeros(num_clusters, points.shape[-1])
+    for _ in range(max_iter):
+        members = torch.nn.functional.one_hot(labels.clamp_min(0), num_clusters).to(points.dtype) * mask[..., None]
+        counts = members.sum((0, 1))
+        sums = torch.einsum("ntk,ntd->kd", members, points)
+        centres = torch.where(counts[:, None] > 0, sums / counts.clamp_min(1)[:, None], centres)
+        scores = -0.5 * (points[:, :, None, :] - centres).square().sum(-1)
+        paths, _ = most_likely_path(HMMPotentials(log_initial, log_transition, scores, mask))
+        converged = torch.equal(paths, torch.where(mask, labels, -1))
+        labels = paths
+        if converged:
+            break
+    return torch.where(mask, labels, -1)
 
 
 def _plus_plus(points: Tensor, num_clusters: int, generator: torch.Generator) -> Tensor:

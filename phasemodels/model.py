@@ -220,23 +220,36 @@ class InputDrivenARHMM(nn.Module):
         return PreparedData(batch, current, force, following - current, features)
 
     def initialize(self, data: PreparedData, generator: torch.Generator) -> None:
-        """Scale the priors to the data, then an M-step from k-means++ labels of velocity and wrench.
+        """Scale the priors to the data, then an M-step from k-means labels of velocity and wrench.
 
-        Clusters are numbered in the order they appear in time (their mean position in
-        the normalised time of each demonstration), which an ordered model needs.
+        k-means++ clusters are numbered in the order they appear in time (their mean
+        position in the normalised time of each demonstration), which an ordered model
+        needs. An ordered model started by a generator with an odd seed (every other
+        restart of :func:`inference.fit_em`) takes ordered k-means instead
+        (:func:`inference.ordered_kmeans`), whose clusters follow each other in every
+        demonstration: plain k-means lumps look-alike steps of different phases (a
+        tool at rest on one surface and pushed still into the next), the ordered one
+        can lump neighbours; restarts try both and keep the better fit.
         """
         mask = data.mask
         for component in self.emissions:
             component.set_prior(data)
         self.transitions.set_prior(data.features[mask])
         self.goal = data.batch.goal.mean(0)
-        labels = inference.kmeans(self._initial_points(data), self.n_phases, generator).labels
-        progress = (torch.arange(mask.shape[1], device=mask.device)[None] / data.batch.num_steps[:, None])[mask]
-        mean_time = torch.zeros(self.n_phases, dtype=progress.dtype).index_add_(0, labels, progress)
-        mean_time = mean_time / torch.bincount(labels, minlength=self.n_phases).clamp_min(1)
-        rank = torch.empty_like(labels[: self.n_phases])
-        rank[mean_time.argsort()] = torch.arange(self.n_phases, device=labels.device)
-        self.m_step(data, _hard_posterior(rank[labels], mask, self.n_phases, self.dtype, self.transitions.allowed))
+        points = self._initial_points(data)
+        if self.ordered and generator.initial_seed() % 2 == 1:
+            padded = points.new_zeros(*mask.shape, points.shape[-1])
+            padded[mask] = points
+            labels = inference.ordered_kmeans(padded, mask, self.n_phases, generator)[mask]
+        else:
+            labels = inference.kmeans(points, self.n_phases, generator).labels
+            progress = (torch.arange(mask.shape[1], device=mask.device)[None] / data.batch.num_steps[:, None])[mask]
+            mean_time = torch.zeros(self.n_phases, dtype=progress.dtype).index_add_(0, labels, progress)
+            mean_time = mean_time / torch.bincount(labels, minlength=self.n_phases).clamp_min(1)
+            rank = torch.empty_like(labels[: self.n_phases])
+            rank[mean_time.argsort()] = torch.arange(self.n_phases, device=labels.device)
+            labels = rank[labels]
+        self.m_step(data, _hard_posterior(labels, mask, self.n_phases, self.dtype, self.transitions.allowed))
 
     def _initial_points(self, data: PreparedData) -> Tensor:
         """Per-step features that k-means clusters for the first M-step."""
