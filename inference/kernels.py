@@ -176,6 +176,20 @@ def exp_nonpositive(x):
     return p * first * second
 
 
+@numba.njit(cache=True, inline="always")
+def _block_logits(weights, phi, count, logit, largest):
+    """``logit[b] = weights . phi[:, b]`` for the first ``count`` samples of a block, and
+    ``largest[b]`` raised to it (a comparison, which vectorises where ``max()`` does not)."""
+    for b in range(count):
+        logit[b] = 0.0
+    for d in range(phi.shape[0]):
+        w = weights[d]
+        for b in range(count):
+            logit[b] += w * phi[d, b]
+    for b in range(count):
+        largest[b] = logit[b] if logit[b] > largest[b] else largest[b]
+
+
 @numba.njit(parallel=True, cache=True)
 def softmax_log_probabilities(features, weights, classes, class_counts, out):
     """``out[t, r, j] = log softmax_j(W_r phi_t)`` over the classes ``classes[r, :class_counts[r]]``, -inf elsewhere.
@@ -208,14 +222,7 @@ def softmax_log_probabilities(features, weights, classes, class_counts, out):
                     norm[b] = 0.0
                 for a in range(reached):
                     j = classes[r, a]
-                    for b in range(n):
-                        logit[j, b] = 0.0
-                    for d in range(dim):
-                        w = weights[r, j, d]
-                        for b in range(n):
-                            logit[j, b] += w * phi[d, b]
-                    for b in range(n):
-                        log_norm[b] = logit[j, b] if logit[j, b] > log_norm[b] else log_norm[b]  # vectorises, unlike max()
+                    _block_logits(weights[r, j], phi, n, logit[j], log_norm)
                 for a in range(reached):
                     j = classes[r, a]
                     for b in range(n):
@@ -289,13 +296,7 @@ def softmax_newton_sums(
                     for b in range(n):
                         count[a, b] = counts[start + b, r, j]
                         total[b] += count[a, b]
-                        logit[a, b] = 0.0
-                    for d in range(dim):
-                        w = weights[r, j, d]
-                        for b in range(n):
-                            logit[a, b] += w * phi[d, b]
-                    for b in range(n):
-                        log_norm[b] = logit[a, b] if logit[a, b] > log_norm[b] else log_norm[b]  # vectorises, unlike max()
+                    _block_logits(weights[r, j], phi, n, logit[a], log_norm)
                 for b in range(n):
                     scratch[b] = 0.0
                 for a in range(reached):
@@ -332,6 +333,33 @@ def softmax_newton_sums(
                         moments[c, r, column, e] += h
 
 
+@numba.njit(cache=True, inline="always")
+def _stacked_columns(regressors, inputs, targets, shift, block, z):
+    """Load block ``block`` of ``_BLOCK`` steps (blocks numbered chain by chain) into ``z``.
+
+    ``z[:, b] = [regressors, inputs, 1, targets][n, start + b] - shift`` for ``b < count``,
+    column-major (``shift`` is zero at the constant); returns ``(n, start, count)``.
+    """
+    num_steps, dim_a = regressors.shape[1], regressors.shape[2]
+    dim_b, dim_m = inputs.shape[2], targets.shape[2]
+    blocks_per_chain = (num_steps + _BLOCK - 1) // _BLOCK
+    n = block // blocks_per_chain
+    start = (block - n * blocks_per_chain) * _BLOCK
+    count = min(_BLOCK, num_steps - start)
+    for c in range(dim_a):
+        for b in range(count):
+            z[c, b] = regressors[n, start + b, c] - shift[c]
+    for c in range(dim_b):
+        for b in range(count):
+            z[dim_a + c, b] = inputs[n, start + b, c] - shift[dim_a + c]
+    for b in range(count):
+        z[dim_a + dim_b, b] = 1.0
+    for c in range(dim_m):
+        for b in range(count):
+            z[dim_a + dim_b + 1 + c, b] = targets[n, start + b, c] - shift[dim_a + dim_b + 1 + c]
+    return n, start, count
+
+
 @numba.njit(parallel=True, cache=True, fastmath={"contract"})
 def whitened_residual_log_density(regressors, inputs, targets, whitening, constant, out):
     """``out[n, t, k] = constant[k] - |G_k z_nt|^2 / 2`` with ``z = [regressors, inputs, 1, targets]``.
@@ -342,32 +370,19 @@ def whitened_residual_log_density(regressors, inputs, targets, whitening, consta
     ``_BLOCK`` at a time (blocks of all chains shared out among the threads), column-major,
     so the loops over them vectorise.
     """
-    num_chains, num_steps, dim_a = regressors.shape
-    dim_b, dim_m = inputs.shape[2], targets.shape[2]
+    num_chains, num_steps, _ = regressors.shape
     num_components, rows, width = whitening.shape
     blocks_per_chain = (num_steps + _BLOCK - 1) // _BLOCK
     num_blocks = num_chains * blocks_per_chain
     num_tasks = min(num_blocks, 64)
     size = (num_blocks + num_tasks - 1) // num_tasks
+    no_shift = np.zeros(width)
     for task in numba.prange(num_tasks):
         z = np.empty((width, _BLOCK))
         value = np.empty(_BLOCK)
         squares = np.empty(_BLOCK)
         for block in range(task * size, min(num_blocks, (task + 1) * size)):
-            n = block // blocks_per_chain
-            start = (block - n * blocks_per_chain) * _BLOCK
-            count = min(_BLOCK, num_steps - start)
-            for c in range(dim_a):
-                for b in range(count):
-                    z[c, b] = regressors[n, start + b, c]
-            for c in range(dim_b):
-                for b in range(count):
-                    z[dim_a + c, b] = inputs[n, start + b, c]
-            for b in range(count):
-                z[dim_a + dim_b, b] = 1.0
-            for c in range(dim_m):
-                for b in range(count):
-                    z[dim_a + dim_b + 1 + c, b] = targets[n, start + b, c]
+            n, start, count = _stacked_columns(regressors, inputs, targets, no_shift, block, z)
             for k in range(num_components):
                 for b in range(count):
                     squares[b] = 0.0
@@ -395,8 +410,7 @@ def weighted_stacked_moments(regressors, inputs, targets, shift, weights, mask, 
     within a block the loops run over its steps (class-major), and sums may be
     reassociated (round-off only).
     """
-    num_chains, num_steps, dim_a = regressors.shape
-    dim_b, dim_m = inputs.shape[2], targets.shape[2]
+    num_chains, num_steps, _ = regressors.shape
     num_chunks, num_components, q, _ = out.shape
     blocks_per_chain = (num_steps + _BLOCK - 1) // _BLOCK
     num_blocks = num_chains * blocks_per_chain
@@ -406,20 +420,7 @@ def weighted_stacked_moments(regressors, inputs, targets, shift, weights, mask, 
         weighted = np.empty((num_components, q, _BLOCK))
         sums = np.zeros((num_components, q, q))
         for block in range(c * size, min(num_blocks, (c + 1) * size)):
-            n = block // blocks_per_chain
-            start = (block - n * blocks_per_chain) * _BLOCK
-            count = min(_BLOCK, num_steps - start)
-            for i in range(dim_a):
-                for b in range(count):
-                    z[i, b] = regressors[n, start + b, i] - shift[i]
-            for i in range(dim_b):
-                for b in range(count):
-                    z[dim_a + i, b] = inputs[n, start + b, i] - shift[dim_a + i]
-            for b in range(count):
-                z[dim_a + dim_b, b] = 1.0
-            for i in range(dim_m):
-                for b in range(count):
-                    z[dim_a + dim_b + 1 + i, b] = targets[n, start + b, i] - shift[dim_a + dim_b + 1 + i]
+            n, start, count = _stacked_columns(regressors, inputs, targets, shift, block, z)
             for k in range(num_components):
                 for b in range(count):
                     weighted[k, 0, b] = weights[n, start + b, k] if mask[n, start + b] else 0.0
