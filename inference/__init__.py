@@ -12,7 +12,13 @@ from .queries import filtered, posterior, viterbi
 from .potentials import Filtered, HMMPotentials, Posterior
 from .runner import job_hash, run_jobs
 from .selection import SelectionResult, select_phases
-from .regression import LinearGaussianFit, linear_gaussian_log_prior, weighted_linear_regression, whitened_residual_log_density
+from .regression import (
+    LinearGaussianFit,
+    linear_gaussian_log_prior,
+    padded_weighted_linear_regression,
+    weighted_linear_regression,
+    whitened_residual_log_density,
+)
 from .softmax_regression import (
     SoftmaxFit,
     fit_softmax_regression,
@@ -50,6 +56,7 @@ __all__ = [
     "masked_log_softmax",
     "most_likely_path",
     "ordered_kmeans",
+    "padded_weighted_linear_regression",
     "posterior",
     "reseed_dead_phases",
     "run_jobs",

@@ -10,8 +10,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from inference import linear_gaussian_log_prior, whitened_residual_log_density
-from inference.regression import padded_weighted_linear_regression
+from inference import linear_gaussian_log_prior, padded_weighted_linear_regression, whitened_residual_log_density
 
 
 def linear_gaussian_log_density(
