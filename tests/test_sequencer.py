@@ -139,6 +139,21 @@ def test_limits_stop_the_run_with_zero_wrench(valley_model, limits, reason):
     assert log.success is False
 
 
+def test_speed_limit_measures_over_the_time_between_readings(valley_model):
+    """A reading lost on the way (FRI drops datagrams) must not double the apparent speed."""
+    _, model, primitives = valley_model
+    start = ValleyScene().default_start("left")
+    sequencer = robot.Sequencer(model, primitives, None, robot.SafetyLimits(max_speed=0.5))
+    period, speed = 0.01, 0.3  # m/s: below the limit, but twice it is above
+    for time in (0.0, period, 3 * period, 4 * period):  # the reading at 2 periods never came
+        position = start + np.array([speed * time, 0.0, 0.0])
+        reading = robot.RobotReading(time, position, np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(6))
+        _, reason = sequencer.control(reading, period)
+        assert reason is None, reason
+    too_fast = robot.RobotReading(5 * period, position + [0.006, 0.0, 0.0], np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(6))
+    assert sequencer.control(too_fast, period)[1].startswith("speed limit: 0.600")
+
+
 def test_run_log_has_the_demonstration_columns_and_reads_back(valley_model, tmp_path):
     _, model, primitives = valley_model
     log = robot.Sequencer(model, primitives, robot.sim.Valley(side="right"), robot.SafetyLimits(max_time=0.5)).run()
