@@ -63,12 +63,13 @@ def ordered_kmeans(
     look-alike steps from different parts of a task (resting at the start of a
     segment and a static push at its end); the order keeps them apart.
 
-    Padded steps get label -1. The caller standardises the features.
+    A sequence shorter than ``num_clusters`` skips clusters; one that no step starts in
+    is centred at the origin. Padded steps get label -1. The caller standardises the features.
     """
     num_sequences, num_steps, _ = points.shape
     lengths = mask.sum(-1)
-    if int(lengths.min()) < num_clusters:
-        raise ValueError(f"ordered k-means needs at least {num_clusters} steps in every sequence, got {int(lengths.min())}")
+    if int(lengths.sum()) < num_clusters:
+        raise ValueError(f"ordered k-means needs at least {num_clusters} steps, got {int(lengths.sum())}")
     progress = torch.arange(num_steps, device=points.device, dtype=points.dtype)[None] / lengths[:, None]
     drawn = torch.rand(num_sequences, num_clusters - 1, generator=generator, dtype=points.dtype, device=generator.device)
     even = torch.arange(1, num_clusters, dtype=points.dtype) / num_clusters

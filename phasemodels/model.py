@@ -50,11 +50,6 @@ class PreparedData:
         """``(N, T)`` valid steps."""
         return self.batch.mask
 
-    @property
-    def transition_mask(self) -> Tensor:
-        """``(N, T - 1)`` valid transitions (into steps 1 .. T - 1)."""
-        return self.batch.mask[:, 1:]
-
     @cached_property
     def transition_features(self) -> Tensor:
         """``(N, T - 1, D)`` features of the steps transitions go into, contiguous (flattened without a copy)."""

@@ -306,7 +306,7 @@ class Sequencer:
         )
         self.executor = PrimitiveExecutor(self.primitives, self.executor.time_constant, self.executor.max_lead)
         self._rows: dict[str, list] = {key: [] for key in _LOG_KEYS}
-        self._previous_position: tuple[float, np.ndarray] | None = None  # time and position of the last reading
+        self._previous_sample: tuple[float, np.ndarray] | None = None  # time and position of the last reading
         self._start_time: float | None = None
         self._success_since: float | None = None
         self._reference = self._given_reference
@@ -329,7 +329,7 @@ class Sequencer:
         if phase != self.executor.active:
             self.executor.switch(phase, state)
         position = np.asarray(reading.position, dtype=np.float64)
-        previous, self._previous_position = self._previous_position, (reading.time, position)
+        previous, self._previous_sample = self._previous_sample, (reading.time, position)
         speed = 0.0
         if previous is not None:
             # Over the time between the readings: a lost measurement leaves a gap of two periods.

@@ -41,7 +41,7 @@ def test_ordered_kmeans_labels_never_decrease(seed):
         assert (row[~valid] == -1).all()
 
 
-def test_ordered_kmeans_refuses_sequences_shorter_than_the_clusters():
+def test_ordered_kmeans_refuses_fewer_steps_than_clusters():
     points = torch.zeros(1, 3, 1, dtype=torch.float64)
     with pytest.raises(ValueError, match="at least 4 steps"):
         inference.ordered_kmeans(points, torch.ones(1, 3, dtype=torch.bool), 4, torch.Generator())
