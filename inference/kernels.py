@@ -4,18 +4,18 @@ They run for float64 CPU tensors outside autograd (:func:`inference.dispatch.use
 the torch code they stand in for is what gradients and other devices use, and the
 tests check that both agree. Each kernel is parallel over chains or chunks of
 samples on as many threads as torch uses (:func:`use_torch_threads`), so a
-process-pool worker limited to one torch thread stays on one core. A scalar
-``math.exp`` is several times slower than torch's vectorised one: kernels leave
-exponentials to torch or take :func:`exp_nonpositive`, which vectorises.
+process-pool worker limited to one torch thread stays on one core. Scalar
+``math.exp`` and ``math.log`` calls keep a loop scalar: the kernels take
+:func:`exp_nonpositive` and :func:`log_positive`, which vectorise (with numpy's
+error model, so that a division carries no zero check either).
 
 The forward-backward kernel runs in probability space with per-step
-normalisation. It takes the transitions as probabilities (``exp`` of the log
-transitions; normalised transitions lie in [0, 1]) and shifts the likelihoods by
-their per-step maxima, so nothing overflows. A chain whose normaliser underflows
-(every path less likely than 1e-308 relative to the step's best entries), or whose
-transitions hold entries below e^-700 relative to the step's largest (structural
-zeros among them) or overflow, is marked, and the caller recomputes it in log
-space (see ``inference.messages._kernel_forward_backward``).
+normalisation. It shifts each step's log transitions and log likelihoods by their
+maxima before exponentiating them, so nothing overflows. A chain whose normaliser
+underflows (every path less likely than 1e-308 relative to the step's best
+entries), or whose transitions hold entries below e^-700 relative to the step's
+largest (structural zeros among them), is marked, and the caller recomputes it in
+log space (see ``inference.messages._kernel_forward_backward``).
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ import torch
 if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
 
-_SPARSE_RATIO = math.exp(-700.0)  # smallest transition probability, relative to its step's largest, kept in probability space
+_SPARSE_LOG_RATIO = -700.0  # smallest log transition, relative to its step's largest, kept in probability space
+# Steps or samples the kernels process together, so that their loops over them vectorise.
+_BLOCK = 128
 
 
 def use_torch_threads() -> None:
@@ -40,23 +42,29 @@ def use_torch_threads() -> None:
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
 
 
-@numba.njit(parallel=True, cache=True)
-def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, gamma, xi, log_norm):
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def scaled_forward_backward(log_initial, log_transition, log_likelihood, lengths, gamma, xi, log_norm):
     """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding) and ``log_norm (N,)``.
 
-    ``transition`` holds exp(log transition) (in [0, 1] for normalised transitions);
-    the initial and likelihood terms come in log space and are shifted by their
-    per-step maxima here. ``log_norm[n]`` receives chain n's log marginal likelihood,
-    or NaN when the chain must be recomputed in log space. ``gamma`` holds the scaled
-    likelihoods during the forward pass.
+    Every potential comes in log space. Each step's transition and likelihood terms
+    are shifted by their maxima and exponentiated ``_BLOCK`` steps at a time (the
+    exponentials vectorise), so nothing overflows, whether or not the transitions are
+    normalised. ``log_norm[n]`` receives chain n's log marginal likelihood, or NaN
+    when the chain must be recomputed in log space. During the forward pass ``gamma``
+    holds the scaled likelihoods and ``xi`` the scaled transition probabilities,
+    which the backward pass reads before overwriting them.
     """
     num_chains, _, num_states = log_likelihood.shape
+    width = num_states * num_states
     for n in numba.prange(num_chains):
         length = lengths[n]
         gamma[n, length:] = 0.0  # padding; the caller need not clear the outputs
         xi[n, max(length - 1, 0):] = 0.0
         alpha = np.empty((length, num_states))
         norms = np.empty(length)
+        transition = np.empty(_BLOCK * width)
+        likelihood = np.empty(_BLOCK * num_states)
+        shifts = np.empty(_BLOCK)
         failed = False
         log_total = 0.0
         shift = -np.inf
@@ -74,41 +82,62 @@ def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, ga
             norms[0] = total
             for j in range(num_states):
                 alpha[0, j] /= total
-        for t in range(1, length):
+        for start in range(1, length, _BLOCK):
             if failed:
                 break
-            largest = 0.0
-            smallest = np.inf
-            for i in range(num_states):
-                for j in range(num_states):
-                    value = transition[n, t - 1, i, j]
-                    largest = max(largest, value)
-                    smallest = min(smallest, value)
-            l_shift = -np.inf
-            for j in range(num_states):
-                l_shift = max(l_shift, log_likelihood[n, t, j])
-            # A zero or underflowing entry, or an overflowing one, sends the chain to log space.
-            if not (smallest >= _SPARSE_RATIO * largest and largest < np.inf and smallest > 0.0 and np.isfinite(l_shift)):
-                failed = True
-                break
-            log_total += l_shift
-            total = 0.0
-            for j in range(num_states):
-                lik = math.exp(log_likelihood[n, t, j] - l_shift)
-                gamma[n, t, j] = lik
-                acc = 0.0
+            count = min(_BLOCK, length - start)
+            # The block's log potentials less their step's maxima, then their exponentials in flat loops.
+            for b in range(count):
+                t = start + b
+                largest = -np.inf
+                smallest = np.inf
                 for i in range(num_states):
-                    acc += alpha[t - 1, i] * transition[n, t - 1, i, j]
-                value = acc * lik
-                alpha[t, j] = value
-                total += value
-            if not (total > 0.0 and total < np.inf):
-                failed = True
+                    for j in range(num_states):
+                        value = log_transition[n, t - 1, i, j]
+                        largest = value if value > largest else largest
+                        smallest = value if value < smallest else smallest
+                l_shift = -np.inf
+                for j in range(num_states):
+                    value = log_likelihood[n, t, j]
+                    l_shift = value if value > l_shift else l_shift
+                # An entry below e^-700 of its step's largest (a structural zero among them),
+                # or a non-finite maximum, sends the chain to log space.
+                if not (smallest - largest >= _SPARSE_LOG_RATIO and l_shift - l_shift == 0.0):
+                    failed = True
+                shifts[b] = largest + l_shift
+                for i in range(num_states):
+                    for j in range(num_states):
+                        transition[b * width + i * num_states + j] = log_transition[n, t - 1, i, j] - largest
+                for j in range(num_states):
+                    likelihood[b * num_states + j] = log_likelihood[n, t, j] - l_shift
+            if failed:
                 break
-            norms[t] = total
-            inverse = 1.0 / total
-            for j in range(num_states):
-                alpha[t, j] *= inverse
+            for e in range(count * width):
+                transition[e] = exp_nonpositive(transition[e])
+            for e in range(count * num_states):
+                likelihood[e] = exp_nonpositive(likelihood[e])
+            for b in range(count):
+                t = start + b
+                total = 0.0
+                for j in range(num_states):
+                    lik = likelihood[b * num_states + j]
+                    gamma[n, t, j] = lik
+                    acc = 0.0
+                    for i in range(num_states):
+                        probability = transition[b * width + i * num_states + j]
+                        xi[n, t - 1, i, j] = probability
+                        acc += alpha[t - 1, i] * probability
+                    value = acc * lik
+                    alpha[t, j] = value
+                    total += value
+                if not (total > 0.0 and total < np.inf):
+                    failed = True
+                    break
+                norms[t] = total
+                log_total += shifts[b]
+                inverse = 1.0 / total
+                for j in range(num_states):
+                    alpha[t, j] *= inverse
         if failed:
             log_norm[n] = np.nan
             continue
@@ -121,7 +150,7 @@ def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, ga
             for j in range(num_states):
                 gamma_weight = gamma[n, t, j] * beta[j] * inverse
                 for i in range(num_states):
-                    weight = transition[n, t - 1, i, j] * gamma_weight
+                    weight = xi[n, t - 1, i, j] * gamma_weight
                     xi[n, t - 1, i, j] = alpha[t - 1, i] * weight
                     previous[i] += weight
             for j in range(num_states):
@@ -131,7 +160,7 @@ def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, ga
         for j in range(num_states):
             gamma[n, 0, j] = alpha[0, j] * beta[j]
         for t in range(length):
-            log_total += math.log(norms[t])
+            log_total += log_positive(norms[t])
         log_norm[n] = log_total
 
 
@@ -139,8 +168,6 @@ def scaled_forward_backward(log_initial, transition, log_likelihood, lengths, ga
 _LOG2_E = 1.4426950408889634
 _LN2_HIGH = 6.93147180369123816490e-01
 _LN2_LOW = 1.90821492927058770002e-10
-# Samples the Newton kernel processes together, class-major, so its loops over them vectorise.
-_BLOCK = 128
 
 
 @numba.njit(cache=True)
@@ -176,6 +203,51 @@ def exp_nonpositive(x):
     return p * first * second
 
 
+# log(x) = k ln 2 + log(1 + f) with x = 2^k (1 + f), sqrt(1/2) <= 1 + f < sqrt(2).
+_SQRT2 = 1.4142135623730951
+_SMALLEST_NORMAL = 2.2250738585072014e-308
+_TWO_54 = 18014398509481984.0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def log_positive(x):
+    """``log(x)`` for positive finite ``x`` (subnormals included) within one unit in the last place, in code that vectorises.
+
+    Like :func:`exp_nonpositive`, it stands in for a scalar ``math.log`` call inside
+    loops. The exponent and mantissa come from the bits, the mantissa is brought
+    into [sqrt(1/2), sqrt(2)), and log(1 + f) = f - f^2/2 + s (f^2/2 + R(s^2)) with
+    s = f / (2 + f), where R is the Taylor series of 2 atanh(s) / s - 2 to s^24
+    (truncation below 1e-18 relative for |s| < 0.172). Zero, negative, infinite or
+    NaN inputs give meaningless results: the callers never pass them.
+    """
+    tiny = x < _SMALLEST_NORMAL
+    x = x * _TWO_54 if tiny else x
+    bits = np.float64(x).view(np.int64)
+    k = np.float64((bits >> 52) - 1023) - (54.0 if tiny else 0.0)
+    m = np.int64((bits & 0xFFFFFFFFFFFFF) | 0x3FF0000000000000).view(np.float64)  # in [1, 2)
+    high = m > _SQRT2
+    m = 0.5 * m if high else m
+    k = k + 1.0 if high else k
+    f = m - 1.0
+    s = f / (2.0 + f)
+    z = s * s
+    r = 2.0 / 25.0
+    r = r * z + 2.0 / 23.0
+    r = r * z + 2.0 / 21.0
+    r = r * z + 2.0 / 19.0
+    r = r * z + 2.0 / 17.0
+    r = r * z + 2.0 / 15.0
+    r = r * z + 2.0 / 13.0
+    r = r * z + 2.0 / 11.0
+    r = r * z + 2.0 / 9.0
+    r = r * z + 2.0 / 7.0
+    r = r * z + 2.0 / 5.0
+    r = r * z + 2.0 / 3.0
+    r = r * z
+    half_square = 0.5 * f * f
+    return k * _LN2_HIGH - ((half_square - (s * (half_square + r) + k * _LN2_LOW)) - f)
+
+
 @numba.njit(cache=True, inline="always")
 def _block_logits(weights, phi, count, logit, largest):
     """``logit[b] = weights . phi[:, b]`` for the first ``count`` samples of a block, and
@@ -190,7 +262,7 @@ def _block_logits(weights, phi, count, logit, largest):
         largest[b] = logit[b] if logit[b] > largest[b] else largest[b]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, error_model="numpy")
 def softmax_log_probabilities(features, weights, classes, class_counts, out):
     """``out[t, r, j] = log softmax_j(W_r phi_t)`` over the classes ``classes[r, :class_counts[r]]``, -inf elsewhere.
 
@@ -228,7 +300,7 @@ def softmax_log_probabilities(features, weights, classes, class_counts, out):
                     for b in range(n):
                         norm[b] += exp_nonpositive(logit[j, b] - log_norm[b])
                 for b in range(n):
-                    log_norm[b] += math.log(norm[b])
+                    log_norm[b] += log_positive(norm[b])
                 for a in range(reached):
                     j = classes[r, a]
                     for b in range(n):
@@ -239,15 +311,19 @@ def softmax_log_probabilities(features, weights, classes, class_counts, out):
                         out[start + b, r, j] = result[r, j, b]
 
 
-@numba.njit(parallel=True, cache=True, fastmath={"reassoc", "contract"})
+@numba.njit(parallel=True, cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def softmax_newton_sums(
-    features, counts, weights, classes, class_counts, pairs, pair_columns, pair_counts, objective, gradient, moments
+    features, counts, weights, classes, class_counts, pairs, pair_columns, pair_counts, log_probs, given,
+    objective, gradient, moments,
 ):
     """Sums over samples of the softmax regression's expected log-likelihood and its derivatives.
 
     For ``features (n, D)``, ``counts (n, R, K)`` and ``weights (R, K, D)``, row r
     reaches the classes ``classes[r, :class_counts[r]]`` (the others have probability
-    0 and count 0). Over chunk c of the samples, ``objective[c, r]`` receives
+    0 and count 0). ``log_probs (n, R, K)`` holds log softmax(W_r phi_n): read from it
+    when ``given`` (the caller has them at these weights already), otherwise written
+    to it as :func:`softmax_log_probabilities` would.
+    Over chunk c of the samples, ``objective[c, r]`` receives
     sum_n sum_j counts log p, ``gradient[c, r, j]`` sum_n (counts_j - total p_j) phi
     and ``moments[c, r, column]`` sum_n total p_j (delta_jj2 - p_j2) phi phi^T (its
     D(D+1)/2 products in ``torch.triu_indices`` order) for the class pairs
@@ -267,6 +343,7 @@ def softmax_newton_sums(
         count = np.empty((width, _BLOCK))
         logit = np.empty((width, _BLOCK))
         prob = np.empty((width, _BLOCK))
+        result = np.empty((num_rows, log_probs.shape[2], _BLOCK))
         total = np.empty(_BLOCK)
         log_norm = np.empty(_BLOCK)
         scratch = np.empty(_BLOCK)
@@ -285,34 +362,51 @@ def softmax_newton_sums(
                     for b in range(n):
                         products[e, b] = phi[d, b] * phi[d2, b]
                     e += 1
+            if given:
+                for b in range(n):
+                    for r in range(num_rows):
+                        for j in range(result.shape[1]):
+                            result[r, j, b] = log_probs[start + b, r, j]
+            else:
+                result[:] = -np.inf
             for r in range(num_rows):
                 reached = class_counts[r]
                 for b in range(n):
                     total[b] = 0.0
-                    log_norm[b] = -np.inf
-                # Logits, their maximum and the total count of every sample.
                 for a in range(reached):
                     j = classes[r, a]
                     for b in range(n):
                         count[a, b] = counts[start + b, r, j]
                         total[b] += count[a, b]
-                    _block_logits(weights[r, j], phi, n, logit[a], log_norm)
-                for b in range(n):
-                    scratch[b] = 0.0
-                for a in range(reached):
+                if given:
+                    for a in range(reached):
+                        j = classes[r, a]
+                        for b in range(n):
+                            prob[a, b] = exp_nonpositive(result[r, j, b])
+                else:
+                    # Logits, their maximum, and the log-normaliser.
                     for b in range(n):
-                        prob[a, b] = exp_nonpositive(logit[a, b] - log_norm[b])
-                        scratch[b] += prob[a, b]
-                for b in range(n):
-                    log_norm[b] += math.log(scratch[b])
-                    scratch[b] = 1.0 / scratch[b]
+                        log_norm[b] = -np.inf
+                        scratch[b] = 0.0
+                    for a in range(reached):
+                        _block_logits(weights[r, classes[r, a]], phi, n, logit[a], log_norm)
+                    for a in range(reached):
+                        for b in range(n):
+                            prob[a, b] = exp_nonpositive(logit[a, b] - log_norm[b])
+                            scratch[b] += prob[a, b]
+                    for b in range(n):
+                        log_norm[b] += log_positive(scratch[b])
+                        scratch[b] = 1.0 / scratch[b]
+                    for a in range(reached):
+                        j = classes[r, a]
+                        for b in range(n):
+                            prob[a, b] *= scratch[b]
+                            result[r, j, b] = logit[a, b] - log_norm[b]
                 accumulated = 0.0
                 for a in range(reached):
                     j = classes[r, a]
                     for b in range(n):
-                        prob[a, b] *= scratch[b]
-                        accumulated += count[a, b] * (logit[a, b] - log_norm[b])
-                    for b in range(n):
+                        accumulated += count[a, b] * result[r, j, b]
                         count[a, b] -= total[b] * prob[a, b]  # the residual
                     for d in range(dim):
                         g = 0.0
@@ -331,6 +425,11 @@ def softmax_newton_sums(
                         for b in range(n):
                             h += scratch[b] * products[e, b]
                         moments[c, r, column, e] += h
+            if not given:
+                for b in range(n):
+                    for r in range(num_rows):
+                        for j in range(result.shape[1]):
+                            log_probs[start + b, r, j] = result[r, j, b]
 
 
 @numba.njit(cache=True, inline="always")

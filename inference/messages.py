@@ -141,10 +141,9 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
     gamma = torch.empty_like(log_likelihood)  # the kernel writes every entry
     xi = torch.empty_like(log_transition)
     total = torch.empty_like(log_initial[:, 0])
-    transition = torch.exp(log_transition)  # vectorised; normalised transitions cannot overflow
     use_torch_threads()
     scaled_forward_backward(
-        log_initial.numpy(), transition.numpy(), log_likelihood.numpy(), mask.sum(-1).numpy(),
+        log_initial.numpy(), log_transition.numpy(), log_likelihood.numpy(), mask.sum(-1).numpy(),
         gamma.numpy(), xi.numpy(), total.numpy(),
     )
     exact = torch.isnan(total)

@@ -31,12 +31,15 @@ class SoftmaxFit(NamedTuple):
         objective: ``(R,)`` objective at the maximiser.
         iterations: Newton iterations taken.
         converged: whether every row met the tolerance.
+        log_probabilities: ``(n, R, K)`` log softmax of every sample at the maximiser
+            (what :func:`softmax_log_probabilities` would return there).
     """
 
     weights: Tensor
     objective: Tensor
     iterations: int
     converged: bool
+    log_probabilities: Tensor
 
 
 def softmax_objective(
@@ -91,6 +94,7 @@ def fit_softmax_regression(
     allowed: Tensor | None = None,
     tol: float = 1e-10,
     max_iter: int = 100,
+    log_probabilities: Tensor | None = None,
 ) -> SoftmaxFit:
     """Maximise :func:`softmax_objective` for every row.
 
@@ -105,6 +109,8 @@ def fit_softmax_regression(
             the others stay zero.
         tol: stop when every row's Newton decrement is below ``tol * (1 + |objective|)``.
         max_iter: at most this many Newton steps.
+        log_probabilities: ``(n, R, K)`` log softmax at ``initial_weights`` where the caller
+            has them (an E-step computed them), which saves computing them again.
     """
     num_rows, num_classes, dim = initial_weights.shape
     if allowed is None:
@@ -120,14 +126,16 @@ def fit_softmax_regression(
     fixed_block = fixed[:, :, None] | fixed[:, None, :]
     fixed_diagonal = torch.diag_embed(fixed.to(weights.dtype))
 
-    def statistics(at: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        objective, gradient, hessian = _newton_statistics(at, features, counts, allowed, free)
+    def statistics(at: Tensor, log_probs: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        objective, gradient, hessian, log_probs = _newton_statistics(at, features, counts, allowed, free, log_probs)
         objective = objective - 0.5 * (precision * at.square()).sum((-2, -1))
         gradient = (gradient - precision * at).reshape(num_rows, -1) * free_flat
         hessian = hessian + torch.diag(precision.repeat(num_classes))
-        return objective, gradient, hessian.masked_fill(fixed_block, 0.0) + fixed_diagonal
+        return objective, gradient, hessian.masked_fill(fixed_block, 0.0) + fixed_diagonal, log_probs
 
-    objective, gradient, hessian = statistics(weights)
+    if not torch.equal(weights, initial_weights):  # nonzero reference weights: the given values do not hold
+        log_probabilities = None
+    objective, gradient, hessian, log_probs = statistics(weights, log_probabilities)
     converged = False
     iteration = 0
     for iteration in range(1, max_iter + 1):
@@ -140,7 +148,7 @@ def fit_softmax_regression(
         size = torch.ones(num_rows, dtype=weights.dtype, device=weights.device)
         for _ in range(40):
             candidate = weights + size[:, None, None] * step_full
-            new_objective, new_gradient, new_hessian = statistics(candidate)
+            new_objective, new_gradient, new_hessian, new_log_probs = statistics(candidate)
             accepted = new_objective >= objective
             if bool(accepted.all()):
                 break
@@ -149,26 +157,31 @@ def fit_softmax_regression(
         objective = torch.where(accepted, new_objective, objective)
         gradient = torch.where(accepted[:, None], new_gradient, gradient)
         hessian = torch.where(accepted[:, None, None], new_hessian, hessian)
-    return SoftmaxFit(weights, objective, iteration, converged)
+        log_probs = new_log_probs if bool(accepted.all()) else torch.where(accepted[:, None], new_log_probs, log_probs)
+    return SoftmaxFit(weights, objective, iteration, converged, log_probs)
 
 
-def _newton_statistics(weights: Tensor, features: Tensor, counts: Tensor, allowed: Tensor, free: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Expected log-likelihood ``(R,)``, its gradient ``(R, K, D)`` and negative Hessian ``(R, K*D, K*D)``.
+def _newton_statistics(
+    weights: Tensor, features: Tensor, counts: Tensor, allowed: Tensor, free: Tensor, log_probs: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Expected log-likelihood ``(R,)``, its gradient ``(R, K, D)``, negative Hessian ``(R, K*D, K*D)``
+    and the log probabilities ``(n, R, K)``, which the caller may already have (``log_probs``).
 
     ``counts`` is ``(n, R, K)``. Unpenalised; Hessian entries of classes that are not
     ``free`` are meaningless (the caller masks them).
     """
-    if use_compiled(features.shape[0], features, weights, counts):
-        return _compiled_newton_statistics(weights, features, counts, allowed, free)
-    log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
+    if use_compiled(features.shape[0], features, weights, counts, *([] if log_probs is None else [log_probs])):
+        return _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs)
+    if log_probs is None:
+        log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
     terms = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs))
     probs = log_probs.exp()
     totals = counts.sum(-1)  # (n, R)
     gradient = torch.einsum("nrk,nd->rkd", counts - totals[..., None] * probs, features)
-    return terms.sum((0, 2)), gradient, _negative_hessian(features, probs, totals)
+    return terms.sum((0, 2)), gradient, _negative_hessian(features, probs, totals), log_probs
 
 
-def _compiled_newton_statistics(weights, features, counts, allowed, free) -> tuple[Tensor, Tensor, Tensor]:
+def _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_newton_statistics` by one compiled pass over the samples (:func:`inference.kernels.softmax_newton_sums`).
 
     The pass sums the objective, the gradient and the pair blocks of the Hessian
@@ -181,12 +194,14 @@ def _compiled_newton_statistics(weights, features, counts, allowed, free) -> tup
     objective = features.new_empty(_KERNEL_CHUNKS, num_rows)
     gradient = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes, dim)
     moments = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes * (num_classes + 1) // 2, dim * (dim + 1) // 2)
+    given = log_probs is not None
+    log_probs = log_probs.contiguous() if given else features.new_empty(features.shape[0], num_rows, num_classes)
     use_torch_threads()
     softmax_newton_sums(
-        features.numpy(), counts.numpy(), weights.contiguous().numpy(), *layout,
+        features.numpy(), counts.numpy(), weights.contiguous().numpy(), *layout, log_probs.numpy(), given,
         objective.numpy(), gradient.numpy(), moments.numpy(),
     )
-    return objective.sum(0), gradient.sum(0), _hessian_from_pair_moments(moments.sum(0), num_classes, dim)
+    return objective.sum(0), gradient.sum(0), _hessian_from_pair_moments(moments.sum(0), num_classes, dim), log_probs
 
 
 def _reached_classes(allowed: Tensor) -> tuple[Tensor, Tensor]:

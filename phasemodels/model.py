@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cached_property
+import operator
+from dataclasses import dataclass, field
+from functools import cached_property, reduce
 from typing import Sequence
 
 import numpy as np
@@ -19,7 +20,7 @@ from .demonstration import Demonstration
 from .dynamics import LinearGaussianDynamics
 from .features import FeatureFunction, TransitionFeatures, resolve_features
 from .symmetry import flip_mask, mirror_signs, reflect
-from .transitions import SoftmaxTransitions
+from .transitions import LogTransitionCache, SoftmaxTransitions
 from .wrench_observation import WrenchObservation, contact_coordinates
 
 
@@ -44,6 +45,7 @@ class PreparedData:
     wrench: Tensor
     increment: Tensor
     features: Tensor
+    log_transition_cache: LogTransitionCache = field(default_factory=LogTransitionCache, repr=False, compare=False)
 
     @property
     def mask(self) -> Tensor:
@@ -264,10 +266,10 @@ class InputDrivenARHMM(nn.Module):
         early = [value for value, c in zip(likelihoods, self.emissions) if c.observed_early]
         return HMMPotentials(
             self.transitions.log_initial(data.features[:, 0]),
-            self.transitions.log_transition(data.transition_features),
-            sum(likelihoods),
+            self.transitions.log_transition(data.transition_features, data.log_transition_cache),
+            reduce(operator.add, likelihoods),  # not sum(): 0 + x would copy a single term
             data.mask,
-            sum(early) if early else None,
+            reduce(operator.add, early) if early else None,
         )
 
     def m_step(self, data: PreparedData, posterior: Posterior) -> None:
@@ -278,10 +280,8 @@ class InputDrivenARHMM(nn.Module):
         """
         for component in self.emissions:
             component.m_step(data, posterior.gamma)
-        features = data.transition_features
         self.transitions.m_step(
-            data.features[:, 0], posterior.gamma[:, 0], features.reshape(-1, features.shape[-1]),
-            posterior.xi.reshape(-1, *posterior.xi.shape[-2:]),
+            data.features[:, 0], posterior.gamma[:, 0], data.transition_features, posterior.xi, data.log_transition_cache
         )
 
     def log_prior(self) -> Tensor:

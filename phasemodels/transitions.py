@@ -33,6 +33,42 @@ def softmax_log_transition(transition_weights: Tensor, features: Tensor, allowed
     return flat.reshape(*features.shape[:-1], *flat.shape[1:])
 
 
+class LogTransitionCache:
+    """The log transition tensors of one batch, at the weights they were computed from.
+
+    The E-step stores what it computes; the M-step starts its Newton iterations from
+    it and stores the log probabilities of its last pass, which the next E-step
+    takes. So each EM iteration evaluates the softmax of every step once less. The
+    entry is keyed by the weight tensors and their version counters, and by the
+    version of the stored tensor: assigning new weights or changing either in place
+    (``load_state_dict``, a restart's initialisation) makes it stale.
+    """
+
+    def __init__(self) -> None:
+        self._value: Tensor | None = None
+        self._weights: tuple[Tensor, ...] = ()  # held, so that no new tensor can take their identity
+        self._versions: tuple[int, ...] = ()
+
+    def get(self, *weights: Tensor) -> Tensor | None:
+        """The stored tensor if it was computed from exactly ``weights`` as they are now, else None."""
+        if self._value is None or self._versions != self._versions_of(self._value, weights):
+            return None
+        if len(weights) != len(self._weights) or any(w is not held for w, held in zip(weights, self._weights)):
+            return None
+        return self._value
+
+    def put(self, value: Tensor, *weights: Tensor) -> None:
+        """Store ``value`` as computed from ``weights`` (nothing is kept for weights that autograd records)."""
+        recorded = torch.is_grad_enabled() and any(w.requires_grad for w in weights)
+        self._value = None if recorded or value.requires_grad else value
+        self._weights = weights
+        self._versions = self._versions_of(value, weights)
+
+    @staticmethod
+    def _versions_of(value: Tensor, weights: tuple[Tensor, ...]) -> tuple[int, ...]:
+        return (value._version, *(w._version for w in weights))
+
+
 class SoftmaxTransitions(nn.Module):
     """Initial and transition weights with their Newton M-step."""
 
@@ -56,17 +92,33 @@ class SoftmaxTransitions(nn.Module):
         """``(N, K)`` log initial phase probabilities from the first samples' features ``(N, D)``."""
         return softmax_log_initial(self.initial_weights, features)
 
-    def log_transition(self, features: Tensor) -> Tensor:
-        """``(N, T, K, K)`` log transition tensors from features ``(N, T, D)``."""
-        return softmax_log_transition(self.transition_weights, features, self.allowed)
+    def log_transition(self, features: Tensor, cache: LogTransitionCache | None = None) -> Tensor:
+        """``(N, T, K, K)`` log transition tensors from features ``(N, T, D)``.
 
-    def m_step(self, initial_features: Tensor, initial_counts: Tensor, features: Tensor, counts: Tensor) -> None:
+        ``cache`` belongs to ``features`` (one batch): its tensors are taken if they were
+        computed at the current weights, and what is computed is stored there.
+        """
+        if cache is None:
+            return softmax_log_transition(self.transition_weights, features, self.allowed)
+        key = (self.transition_weights, self.allowed, features)
+        value = cache.get(*key)
+        if value is None:
+            value = softmax_log_transition(self.transition_weights, features, self.allowed)
+            cache.put(value, *key)
+        return value
+
+    def m_step(
+        self, initial_features: Tensor, initial_counts: Tensor, features: Tensor, counts: Tensor,
+        cache: LogTransitionCache | None = None,
+    ) -> None:
         """Newton MAP update.
 
         Args:
             initial_features: ``(N, D)`` phi of each first sample; initial_counts ``(N, K)`` its gamma.
-            features: ``(n, D)`` phi of each transition step; counts ``(n, K, K)`` its xi (steps
-                with zero counts, such as padding, add nothing).
+            features: ``(N, T, D)`` phi of each transition step; counts ``(N, T, K, K)`` its xi
+                (steps with zero counts, such as padding, add nothing).
+            cache: the batch's :class:`LogTransitionCache`: the Newton iterations start from
+                its tensors where they hold the current weights, and leave theirs there.
         """
         k = self.num_phases
         reference0 = torch.zeros(1, dtype=torch.long, device=features.device)
@@ -74,15 +126,21 @@ class SoftmaxTransitions(nn.Module):
             initial_features, initial_counts[None], self.initial_weights[None], reference0, self.prior_precision
         )
         self.initial_weights = initial.weights[0]
+        known = None if cache is None else cache.get(self.transition_weights, self.allowed, features)
+        flat = features.reshape(-1, features.shape[-1])
         transitions = fit_softmax_regression(
-            features,
-            counts.permute(1, 0, 2),
+            flat,
+            counts.reshape(flat.shape[0], k, k).permute(1, 0, 2),
             self.transition_weights,
             torch.arange(k, device=features.device),
             self.prior_precision,
             allowed=self.allowed,
+            log_probabilities=None if known is None else known.reshape(flat.shape[0], k, k),
         )
         self.transition_weights = transitions.weights
+        if cache is not None:
+            log_transition = transitions.log_probabilities.reshape(counts.shape)
+            cache.put(log_transition, self.transition_weights, self.allowed, features)
 
     def log_prior(self) -> Tensor:
         """Log density of the L2 prior on the weights (up to a constant)."""

@@ -49,7 +49,7 @@ def test_newton_statistics_are_the_autograd_derivatives_of_the_objective():
     free = allowed.clone()
     free[torch.arange(rows), torch.arange(rows)] = False
     weights = 0.3 * torch.randn(rows, classes, dim, generator=generator) * free[..., None]
-    objective, gradient, hessian = _newton_statistics(weights, features, counts, allowed, free)
+    objective, gradient, hessian, log_probs = _newton_statistics(weights, features, counts, allowed, free)
 
     def expected_log_likelihood(w):
         log_probs = inference.softmax_log_probabilities(features, w, allowed)
@@ -67,6 +67,12 @@ def test_newton_statistics_are_the_autograd_derivatives_of_the_objective():
         block = -autograd_hessian[r, :, :, r].reshape(classes * dim, classes * dim)
         keep = flat_free[r]
         torch.testing.assert_close(hessian[r][keep][:, keep], block[keep][:, keep], rtol=0, atol=1e-9)
+    # The pass also leaves the log probabilities, and taking them back instead of
+    # recomputing them gives the same sums (to round-off of the reassociated sums).
+    torch.testing.assert_close(log_probs, inference.softmax_log_probabilities(features, weights, allowed), rtol=0, atol=1e-13)
+    again = _newton_statistics(weights, features, counts, allowed, free, log_probs.clone())
+    for given, computed in zip(again, (objective, gradient, hessian, log_probs)):
+        torch.testing.assert_close(given, computed, rtol=1e-13, atol=1e-12)
 
 
 def test_whitened_residual_log_density_matches_torch_on_strided_inputs():
@@ -111,6 +117,48 @@ def test_vectorised_exponential_is_within_an_ulp_of_the_c_library():
     assert exp_nonpositive(0.0) == 1.0
     assert exp_nonpositive(-np.inf) == 0.0 and exp_nonpositive(-800.0) == 0.0
     assert math.isnan(exp_nonpositive(np.nan))
+
+
+def test_vectorised_logarithm_is_within_an_ulp_of_the_c_library():
+    import math
+
+    import numpy as np
+
+    from inference.kernels import log_positive
+
+    rng = np.random.default_rng(6)
+    values = np.concatenate([
+        rng.uniform(1, 10, 2000),  # what the kernels take: sums of exponentials, at least 1
+        np.exp(rng.uniform(-708, 709, 2000)),
+        rng.uniform(0, 1, 200) * 2.2250738585072014e-308,  # subnormals
+        1 + rng.uniform(-1e-6, 1e-6, 200),
+        [5e-324, 0.5, 1.0, 2.0, math.sqrt(2), np.nextafter(math.sqrt(2), 2), 1.7976931348623157e308],
+    ])
+    for x in values:
+        assert abs(log_positive(x) - math.log(x)) <= np.spacing(abs(math.log(x))), x
+    assert log_positive(1.0) == 0.0
+
+
+def test_newton_fit_takes_back_the_log_probabilities_it_returns():
+    generator = torch.Generator().manual_seed(7)
+    n, rows, classes, dim = 500, 3, 3, 4
+    features = _features(n, dim, generator)
+    allowed = torch.ones(rows, classes, dtype=torch.bool).triu()
+    counts = torch.rand(rows, n, classes, generator=generator) * allowed[:, None]
+    reference, precision = torch.arange(rows), torch.full((dim,), 0.1)
+    free = allowed.clone()
+    free[reference, reference] = False
+    start = 0.5 * torch.randn(rows, classes, dim, generator=generator) * free[..., None]
+    fit = inference.fit_softmax_regression(features, counts, start, reference, precision, allowed)
+    given = inference.fit_softmax_regression(
+        features, counts, start, reference, precision, allowed,
+        log_probabilities=inference.softmax_log_probabilities(features, start, allowed),
+    )
+    # Exact log-softmax either way: only the order of float64 sums differs.
+    torch.testing.assert_close(fit.log_probabilities, inference.softmax_log_probabilities(features, fit.weights, allowed), rtol=0, atol=1e-12)
+    assert given.iterations == fit.iterations
+    torch.testing.assert_close(given.weights, fit.weights, rtol=0, atol=1e-12)
+    torch.testing.assert_close(given.log_probabilities, fit.log_probabilities, rtol=0, atol=1e-12)
 
 
 def test_padded_regression_matches_the_regression_of_the_gathered_valid_steps():

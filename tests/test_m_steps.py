@@ -5,7 +5,7 @@ import torch
 
 import inference
 import phasemodels as pm
-from inference import fit_softmax_regression, linear_gaussian_log_prior, softmax_objective, weighted_linear_regression
+from inference import dispatch, fit_softmax_regression, linear_gaussian_log_prior, softmax_objective, weighted_linear_regression
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
 torch.set_default_dtype(torch.float64)
@@ -118,3 +118,31 @@ def test_model_m_step_maximises_the_expected_complete_data_objective():
             model.load_state_dict(perturbed)
             assert complete_data_objective(model, data, posterior) < best, name
     model.load_state_dict(state)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
+def test_potentials_after_an_m_step_are_those_of_the_new_parameters(compiled, monkeypatch):
+    # The M-step leaves its last Newton pass's log transitions for the next E-step;
+    # whatever changes the weights afterwards must make the E-step compute them again.
+    monkeypatch.setattr(dispatch, "MIN_SAMPLES", 1 if compiled else 10**9)
+    demos = sample_demonstrations(reference_model(3), 2, 300, seed=3)
+    model = pm.InputDrivenARHMM(3)
+    data = model.prepare(demos)
+    model.initialize(data, torch.Generator().manual_seed(0))
+    before = {name: value.clone() for name, value in model.state_dict().items()}
+    model.m_step(data, inference.forward_backward(model.potentials(data)))
+
+    def check_fresh():
+        # A new batch has nothing stored; the log-softmax is exact in float64 either way.
+        fresh = model.potentials(model.prepare(demos)).log_transition
+        torch.testing.assert_close(model.potentials(data).log_transition, fresh, rtol=0, atol=1e-12)
+
+    assert model.potentials(data).log_transition is model.potentials(data).log_transition  # stored, and reused
+    check_fresh()
+    model.load_state_dict(before)
+    check_fresh()
+    with torch.no_grad():
+        model.transitions.transition_weights.mul_(0.5)
+    check_fresh()
+    model.transitions.transition_weights = 2 * model.transitions.transition_weights
+    check_fresh()
