@@ -89,11 +89,12 @@ def test_whitened_residual_log_density_matches_torch_on_strided_inputs():
     torch.testing.assert_close(compiled, direct, rtol=1e-12, atol=1e-12)
 
 
-def test_kernel_smoother_is_exact_when_transition_potentials_overflow():
+def test_kernel_smoother_is_exact_when_transition_potentials_would_overflow():
     generator = torch.Generator().manual_seed(3)
     log_initial = torch.randn(3, 2, generator=generator)
-    log_transition = 800 + torch.randn(3, 5, 2, 2, generator=generator)  # exp overflows: log space takes over
-    log_transition[0] = torch.randn(5, 2, 2, generator=generator).log_softmax(-1)  # this chain stays compiled
+    # Unnormalised potentials whose exp overflows: the kernel shifts each step by its largest entry.
+    log_transition = 800 + torch.randn(3, 5, 2, 2, generator=generator)
+    log_transition[0] = torch.randn(5, 2, 2, generator=generator).log_softmax(-1)
     log_likelihood = torch.randn(3, 6, 2, generator=generator)
     mask = torch.ones(3, 6, dtype=torch.bool)
     potentials = inference.HMMPotentials(log_initial, log_transition, log_likelihood, mask)
