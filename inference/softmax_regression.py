@@ -21,6 +21,10 @@ from .dispatch import use_compiled
 _CHUNK = 1 << 16
 # The compiled Newton statistics are summed over this many chunks of samples (one per task).
 _KERNEL_CHUNKS = 16
+# A step may lower the objective by this much, relative, and still count as no worse: float64
+# sums over n samples err by about log2(n) * 1.1e-16 relative (2e-15 at 10^6), so a step whose
+# true gain lies below that would otherwise be rejected, and halved, at random.
+_ROUND_OFF = 1e-13
 
 
 class SoftmaxFit(NamedTuple):
@@ -126,8 +130,8 @@ def fit_softmax_regression(
     fixed_block = fixed[:, :, None] | fixed[:, None, :]
     fixed_diagonal = torch.diag_embed(fixed.to(weights.dtype))
 
-    def statistics(at: Tensor, log_probs: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        objective, gradient, hessian, log_probs = _newton_statistics(at, features, counts, allowed, free, log_probs)
+    def statistics(at: Tensor, log_probs: Tensor | None = None, out: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        objective, gradient, hessian, log_probs = _newton_statistics(at, features, counts, allowed, free, log_probs, out)
         objective = objective - 0.5 * (precision * at.square()).sum((-2, -1))
         gradient = (gradient - precision * at).reshape(num_rows, -1) * free_flat
         hessian = hessian + torch.diag(precision.repeat(num_classes))
@@ -136,6 +140,7 @@ def fit_softmax_regression(
     if not torch.equal(weights, initial_weights):  # nonzero reference weights: the given values do not hold
         log_probabilities = None
     objective, gradient, hessian, log_probs = statistics(weights, log_probabilities)
+    spare = None  # a log-probability buffer of ours that holds nothing needed: candidates reuse it
     converged = False
     iteration = 0
     for iteration in range(1, max_iter + 1):
@@ -148,30 +153,37 @@ def fit_softmax_regression(
         size = torch.ones(num_rows, dtype=weights.dtype, device=weights.device)
         for _ in range(40):
             candidate = weights + size[:, None, None] * step_full
-            new_objective, new_gradient, new_hessian, new_log_probs = statistics(candidate)
-            accepted = new_objective >= objective
+            new_objective, new_gradient, new_hessian, new_log_probs = statistics(candidate, out=spare)
+            accepted = new_objective >= objective - _ROUND_OFF * (1 + objective.abs())
             if bool(accepted.all()):
                 break
+            spare = new_log_probs  # every row is evaluated again at its next size
             size = torch.where(accepted, size, 0.5 * size)
         weights = torch.where(accepted[:, None, None], candidate, weights)
         objective = torch.where(accepted, new_objective, objective)
         gradient = torch.where(accepted[:, None], new_gradient, gradient)
         hessian = torch.where(accepted[:, None, None], new_hessian, hessian)
-        log_probs = new_log_probs if bool(accepted.all()) else torch.where(accepted[:, None], new_log_probs, log_probs)
+        if bool(accepted.all()):
+            released, log_probs = log_probs, new_log_probs
+        else:
+            released, log_probs = new_log_probs, torch.where(accepted[:, None], new_log_probs, log_probs)
+        spare = None if released is log_probabilities else released  # the caller's values are never written
     return SoftmaxFit(weights, objective, iteration, converged, log_probs)
 
 
 def _newton_statistics(
-    weights: Tensor, features: Tensor, counts: Tensor, allowed: Tensor, free: Tensor, log_probs: Tensor | None = None
+    weights: Tensor, features: Tensor, counts: Tensor, allowed: Tensor, free: Tensor,
+    log_probs: Tensor | None = None, out: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Expected log-likelihood ``(R,)``, its gradient ``(R, K, D)``, negative Hessian ``(R, K*D, K*D)``
     and the log probabilities ``(n, R, K)``, which the caller may already have (``log_probs``).
+    The compiled pass writes log probabilities it computes into ``out`` where one is given.
 
     ``counts`` is ``(n, R, K)``. Unpenalised; Hessian entries of classes that are not
     ``free`` are meaningless (the caller masks them).
     """
     if use_compiled(features.shape[0], features, weights, counts, *([] if log_probs is None else [log_probs])):
-        return _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs)
+        return _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs, out)
     if log_probs is None:
         log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
     terms = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs))
@@ -181,7 +193,7 @@ def _newton_statistics(
     return terms.sum((0, 2)), gradient, _negative_hessian(features, probs, totals), log_probs
 
 
-def _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs, out) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_newton_statistics` by one compiled pass over the samples (:func:`inference.kernels.softmax_newton_sums`).
 
     The pass sums the objective, the gradient and the pair blocks of the Hessian
@@ -195,7 +207,10 @@ def _compiled_newton_statistics(weights, features, counts, allowed, free, log_pr
     gradient = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes, dim)
     moments = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes * (num_classes + 1) // 2, dim * (dim + 1) // 2)
     given = log_probs is not None
-    log_probs = log_probs.contiguous() if given else features.new_empty(features.shape[0], num_rows, num_classes)
+    if given:
+        log_probs = log_probs.contiguous()
+    else:
+        log_probs = out if out is not None else features.new_empty(features.shape[0], num_rows, num_classes)
     use_torch_threads()
     softmax_newton_sums(
         features.numpy(), counts.numpy(), weights.contiguous().numpy(), *layout, log_probs.numpy(), given,
