@@ -50,23 +50,28 @@ class LogTransitionCache:
         self._versions: tuple[int, ...] = ()
 
     def get(self, *weights: Tensor) -> Tensor | None:
-        """The stored tensor if it was computed from exactly ``weights`` as they are now, else None."""
-        if self._value is None or self._versions != self._versions_of(self._value, weights):
+        """The stored tensor if it was computed from exactly ``weights`` as they are now, else None
+        (always None while autograd records any of them: the stored tensor has no graph)."""
+        if self._value is None or _recorded(weights) or len(weights) != len(self._weights):
             return None
-        if len(weights) != len(self._weights) or any(w is not held for w, held in zip(weights, self._weights)):
+        if any(w is not held for w, held in zip(weights, self._weights)):
             return None
-        return self._value
+        return self._value if self._versions == self._versions_of(self._value, weights) else None
 
     def put(self, value: Tensor, *weights: Tensor) -> None:
         """Store ``value`` as computed from ``weights`` (nothing is kept for weights that autograd records)."""
-        recorded = torch.is_grad_enabled() and any(w.requires_grad for w in weights)
-        self._value = None if recorded or value.requires_grad else value
+        self._value = None if _recorded(weights) or value.requires_grad else value
         self._weights = weights
         self._versions = self._versions_of(value, weights)
 
     @staticmethod
     def _versions_of(value: Tensor, weights: tuple[Tensor, ...]) -> tuple[int, ...]:
         return (value._version, *(w._version for w in weights))
+
+
+def _recorded(tensors: tuple[Tensor, ...]) -> bool:
+    """Whether autograd records operations on any of ``tensors``."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 class SoftmaxTransitions(nn.Module):

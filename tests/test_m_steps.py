@@ -146,3 +146,7 @@ def test_potentials_after_an_m_step_are_those_of_the_new_parameters(compiled, mo
     check_fresh()
     model.transitions.transition_weights = 2 * model.transitions.transition_weights
     check_fresh()
+    # Weights that autograd records (switched on in place, which keeps their version) get a graph.
+    model.potentials(data)
+    model.transitions.transition_weights.requires_grad_()
+    assert model.potentials(data).log_transition.requires_grad
