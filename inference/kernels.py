@@ -262,6 +262,28 @@ def _block_logits(weights, phi, count, logit, largest):
         largest[b] = logit[b] if logit[b] > largest[b] else largest[b]
 
 
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _block_log_softmax(weights, classes, reached, phi, count, log_prob, prob, log_norm, norm):
+    """One row's log softmax ``log_prob[a]`` and softmax ``prob[a]`` of class ``classes[a]`` over its
+    ``reached`` classes, for the first ``count`` samples of a block (``log_norm``, ``norm``: scratch)."""
+    for b in range(count):
+        log_norm[b] = -np.inf
+        norm[b] = 0.0
+    for a in range(reached):
+        _block_logits(weights[classes[a]], phi, count, log_prob[a], log_norm)
+    for a in range(reached):
+        for b in range(count):
+            prob[a, b] = exp_nonpositive(log_prob[a, b] - log_norm[b])
+            norm[b] += prob[a, b]
+    for b in range(count):
+        log_norm[b] += log_positive(norm[b])
+        norm[b] = 1.0 / norm[b]
+    for a in range(reached):
+        for b in range(count):
+            prob[a, b] *= norm[b]
+            log_prob[a, b] -= log_norm[b]
+
+
 @numba.njit(parallel=True, cache=True, error_model="numpy")
 def softmax_log_probabilities(features, weights, classes, class_counts, out):
     """``out[t, r, j] = log softmax_j(W_r phi_t)`` over the classes ``classes[r, :class_counts[r]]``, -inf elsewhere.
@@ -277,6 +299,8 @@ def softmax_log_probabilities(features, weights, classes, class_counts, out):
     for task in numba.prange(num_tasks):
         phi = np.empty((dim, _BLOCK))
         result = np.empty((num_rows, num_classes, _BLOCK))
+        log_prob = np.empty((num_classes, _BLOCK))
+        prob = np.empty((num_classes, _BLOCK))
         log_norm = np.empty(_BLOCK)
         norm = np.empty(_BLOCK)
         for block in range(task * size, min(num_blocks, (task + 1) * size)):
@@ -287,24 +311,11 @@ def softmax_log_probabilities(features, weights, classes, class_counts, out):
                     phi[d, b] = features[start + b, d]
             result[:] = -np.inf
             for r in range(num_rows):
-                reached = class_counts[r]
-                logit = result[r]
-                for b in range(n):
-                    log_norm[b] = -np.inf
-                    norm[b] = 0.0
-                for a in range(reached):
-                    j = classes[r, a]
-                    _block_logits(weights[r, j], phi, n, logit[j], log_norm)
-                for a in range(reached):
+                _block_log_softmax(weights[r], classes[r], class_counts[r], phi, n, log_prob, prob, log_norm, norm)
+                for a in range(class_counts[r]):
                     j = classes[r, a]
                     for b in range(n):
-                        norm[b] += exp_nonpositive(logit[j, b] - log_norm[b])
-                for b in range(n):
-                    log_norm[b] += log_positive(norm[b])
-                for a in range(reached):
-                    j = classes[r, a]
-                    for b in range(n):
-                        logit[j, b] -= log_norm[b]
+                        result[r, j, b] = log_prob[a, b]
             for b in range(n):
                 for r in range(num_rows):
                     for j in range(num_classes):
@@ -384,24 +395,11 @@ def softmax_newton_sums(
                         for b in range(n):
                             prob[a, b] = exp_nonpositive(result[r, j, b])
                 else:
-                    # Logits, their maximum, and the log-normaliser.
-                    for b in range(n):
-                        log_norm[b] = -np.inf
-                        scratch[b] = 0.0
-                    for a in range(reached):
-                        _block_logits(weights[r, classes[r, a]], phi, n, logit[a], log_norm)
-                    for a in range(reached):
-                        for b in range(n):
-                            prob[a, b] = exp_nonpositive(logit[a, b] - log_norm[b])
-                            scratch[b] += prob[a, b]
-                    for b in range(n):
-                        log_norm[b] += log_positive(scratch[b])
-                        scratch[b] = 1.0 / scratch[b]
+                    _block_log_softmax(weights[r], classes[r], reached, phi, n, logit, prob, log_norm, scratch)
                     for a in range(reached):
                         j = classes[r, a]
                         for b in range(n):
-                            prob[a, b] *= scratch[b]
-                            result[r, j, b] = logit[a, b] - log_norm[b]
+                            result[r, j, b] = logit[a, b]
                 accumulated = 0.0
                 for a in range(reached):
                     j = classes[r, a]

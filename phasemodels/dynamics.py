@@ -65,7 +65,8 @@ class LinearGaussianDynamics(nn.Module):
 
     def set_prior(self, data) -> None:
         """Scale the prior to the valid steps of ``data`` (a :class:`~phasemodels.model.PreparedData`)."""
-        regressors, increments = self._regression_data(data)
+        mask = data.mask
+        regressors, increments = torch.cat([data.state[mask], data.wrench[mask]], -1), data.increment[mask]
         tiny = torch.finfo(regressors.dtype).tiny
         variance = regressors.var(0)
         # A regressor that never varies still gets a proper (if weak) prior.
@@ -95,11 +96,6 @@ class LinearGaussianDynamics(nn.Module):
         eye = torch.eye(self.state_dim, dtype=self.transition_matrix.dtype, device=self.transition_matrix.device)
         coefficients = torch.cat([self.transition_matrix - eye, self.input_matrix[:, :, :-1]], -1)
         return linear_gaussian_log_prior(coefficients, self.covariance, self.prior_precision, self.prior_scale).sum()
-
-    @staticmethod
-    def _regression_data(data) -> tuple[Tensor, Tensor]:
-        mask = data.mask
-        return torch.cat([data.state[mask], data.wrench[mask]], -1), data.increment[mask]
 
     def num_free_parameters(self) -> int:
         """A_k, B_k (with offset) and the symmetric Sigma_k of every phase."""

@@ -103,14 +103,16 @@ class SoftmaxTransitions(nn.Module):
         ``cache`` belongs to ``features`` (one batch): its tensors are taken if they were
         computed at the current weights, and what is computed is stored there.
         """
-        if cache is None:
-            return softmax_log_transition(self.transition_weights, features, self.allowed)
-        key = (self.transition_weights, self.allowed, features)
-        value = cache.get(*key)
+        value = None if cache is None else cache.get(*self._cache_key(features))
         if value is None:
             value = softmax_log_transition(self.transition_weights, features, self.allowed)
-            cache.put(value, *key)
+            if cache is not None:
+                cache.put(value, *self._cache_key(features))
         return value
+
+    def _cache_key(self, features: Tensor) -> tuple[Tensor, ...]:
+        """What the log transition tensors of ``features`` are computed from."""
+        return self.transition_weights, self.allowed, features
 
     def m_step(
         self, initial_features: Tensor, initial_counts: Tensor, features: Tensor, counts: Tensor,
@@ -131,7 +133,7 @@ class SoftmaxTransitions(nn.Module):
             initial_features, initial_counts[None], self.initial_weights[None], reference0, self.prior_precision
         )
         self.initial_weights = initial.weights[0]
-        known = None if cache is None else cache.get(self.transition_weights, self.allowed, features)
+        known = None if cache is None else cache.get(*self._cache_key(features))
         flat = features.reshape(-1, features.shape[-1])
         transitions = fit_softmax_regression(
             flat,
@@ -145,7 +147,7 @@ class SoftmaxTransitions(nn.Module):
         self.transition_weights = transitions.weights
         if cache is not None:
             log_transition = transitions.log_probabilities.reshape(counts.shape)
-            cache.put(log_transition, self.transition_weights, self.allowed, features)
+            cache.put(log_transition, *self._cache_key(features))
 
     def log_prior(self) -> Tensor:
         """Log density of the L2 prior on the weights (up to a constant)."""
