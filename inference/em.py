@@ -12,8 +12,9 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from .duration import model_min_duration, smooth
+from .duration import collapse, model_min_duration, smooth
 from .potentials import HMMPotentials, Posterior
+from .substates import model_states_per_phase, phase_posterior
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
 
 
@@ -29,6 +30,8 @@ class EMModel(Protocol):
     A model may also have ``min_duration`` (default 1): its potentials are then those
     of phases lasting at least that many steps (:mod:`inference.duration`), and
     ``m_step`` receives phase posteriors whose ``xi`` counts the transition rows' use.
+    Or it may have ``states_per_phase`` (:mod:`inference.substates`): its potentials
+    and the posteriors its ``m_step`` receives are then over its states.
     """
 
     num_states: int
@@ -61,7 +64,7 @@ class EMResult:
         best_restart: index of the best restart.
         restart_objectives: final objective of every restart.
         reseeded: ``(restart, iteration, phase)`` for every phase re-seeded after losing its weight.
-        posterior: smoothed posterior of the data at the result.
+        posterior: smoothed phase posterior of the data at the result.
         num_steps: number of observed steps (what per-step figures divide by).
     """
 
@@ -103,7 +106,9 @@ def fit_em(
         max_iter: EM iterations per restart.
         tol: stop when the objective improves by less than ``tol`` nats per step.
         min_phase_weight: a phase whose expected number of steps falls below this
-            is re-seeded on the worst-explained stretch of data instead of dying.
+            is re-seeded on the worst-explained stretch of data instead of dying,
+            once per restart: a phase that the data reject again is left empty (else
+            EM would re-seed it forever and never converge).
         method: smoother, see :func:`inference.forward_backward`.
         progress: show a progress bar; ``None`` shows one only on a terminal.
     """
@@ -134,6 +139,7 @@ def fit_em(
     model.load_state_dict(best[1])
     summary = best[2]
     posterior = smooth(model.potentials(batch), model_min_duration(model), method)
+    posterior = phase_posterior(posterior, model_states_per_phase(model))
     if not summary["converged"]:
         warnings.warn(
             f"EM did not converge in {max_iter} iterations (best restart {summary['restart']}); "
@@ -160,7 +166,7 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart)
     history: list[float] = []
     events: list[tuple[int, int]] = []
     reseeded_last = False
-    min_duration = model_min_duration(model)
+    min_duration, states_per_phase = model_min_duration(model), model_states_per_phase(model)
     for iteration in range(max_iter + 1):
         potentials = model.potentials(batch)
         posterior = smooth(potentials, min_duration, method)
@@ -183,7 +189,9 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart)
             return history, True, events
         if iteration == max_iter:
             break
-        posterior, dead = reseed_dead_phases(posterior, potentials, min_phase_weight)
+        posterior, dead = reseed_dead_phases(
+            posterior, potentials, min_phase_weight, states_per_phase, frozenset(k for _, k in events)
+        )
         events.extend((iteration, k) for k in dead)
         reseeded_last = bool(dead)
         model.m_step(batch, posterior)
@@ -192,16 +200,22 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart)
 
 
 def reseed_dead_phases(
-    posterior: Posterior, potentials: HMMPotentials, min_phase_weight: float
+    posterior: Posterior,
+    potentials: HMMPotentials,
+    min_phase_weight: float,
+    states_per_phase: int = 1,
+    exclude: frozenset[int] = frozenset(),
 ) -> tuple[Posterior, list[int]]:
     """Give each phase with expected count below ``min_phase_weight`` the worst-explained stretch.
 
-    The stretch is a window of steps around the step whose best phase explains it
-    least; its posterior becomes certain of the dead phase so the next M-step
-    fits that phase there. Returns the modified posterior and the re-seeded phases.
+    The stretch is a window of steps around the step whose best state explains it
+    least; its posterior becomes certain of the dead phase (its first state, when
+    a phase has ``states_per_phase`` states) so the next M-step fits that phase
+    there. Phases in ``exclude`` are left alone. Returns the modified posterior and
+    the re-seeded phases.
     """
-    weights = posterior.gamma.sum((0, 1))
-    dead = (weights < min_phase_weight).nonzero().flatten().tolist()
+    weights = collapse(posterior.gamma.sum((0, 1)), states_per_phase)
+    dead = [k for k in (weights < min_phase_weight).nonzero().flatten().tolist() if k not in exclude]
     if not dead:
         return posterior, []
     gamma, xi, mask = posterior.gamma.clone(), posterior.xi.clone(), posterior.mask
@@ -213,7 +227,7 @@ def reseed_dead_phases(
         start = max(0, min(step - width // 2, length - width))
         stop = min(length, start + width)
         gamma[chain, start:stop] = 0.0
-        gamma[chain, start:stop, phase] = 1.0
+        gamma[chain, start:stop, phase * states_per_phase] = 1.0
         lo, hi = max(start, 1), min(stop + 1, length)
         xi[chain, lo - 1 : hi - 1] = gamma[chain, lo - 1 : hi - 1, :, None] * gamma[chain, lo:hi, None, :]
         fit[chain, start:stop] = torch.inf

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from .duration import collapse, expand_initial, expand_likelihood, expand_transition, model_min_duration
 from .messages import filter_predict, filter_update
+from .substates import model_states_per_phase
 
 
 @runtime_checkable
@@ -18,7 +19,8 @@ class OnlineModel(Protocol):
     An observation is whatever the caller passes to :meth:`PhaseFilter.update`
     (for the AR-HMM: the state and the wrench of one sample). A model with
     ``min_duration`` above 1 (:mod:`inference.duration`) is filtered on its expanded
-    states and reported in phases.
+    states and reported in phases; so is a model with several states per phase
+    (:mod:`inference.substates`), whose online potentials are over its states.
     """
 
     num_states: int
@@ -50,6 +52,7 @@ class PhaseFilter:
     def __init__(self, model: OnlineModel):
         self.model = model
         self._min_duration = model_min_duration(model)
+        self._states_per_phase = self._min_duration * model_states_per_phase(model)  # one of them is 1
         self.reset()
 
     def reset(self) -> None:
@@ -83,12 +86,12 @@ class PhaseFilter:
         """``(K,)`` p(rho_t | z_1..z_t): the phase of the step about to happen."""
         if self._log_predicted is None:
             raise RuntimeError("no sample yet: call update() first")
-        return collapse(self._log_predicted.exp(), self._min_duration)
+        return collapse(self._log_predicted.exp(), self._states_per_phase)
 
     @property
     def filtered(self) -> Tensor | None:
         """``(K,)`` p(rho_{t-1} | z_1..z_t), or ``None`` before the second sample."""
-        return None if self._log_filtered is None else collapse(self._log_filtered.exp(), self._min_duration)
+        return None if self._log_filtered is None else collapse(self._log_filtered.exp(), self._states_per_phase)
 
     @property
     def phase(self) -> int:

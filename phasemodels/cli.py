@@ -173,6 +173,9 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-duration", type=_positive, default=1, metavar="STEPS",
                         help="with --ordered: every phase lasts at least this many samples, except the last "
                              "of a demonstration (default 1)")
+    parser.add_argument("--sticking", action="store_true",
+                        help="every phase may begin with the tool sticking (at rest, feeling its own wrench) "
+                             "before it moves")
     parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
     parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
@@ -190,6 +193,10 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--min-duration above 1 needs --ordered")
     if args.min_duration > 1 and args.method == "svi":
         raise UsageError("--method svi has no minimum phase duration; use --method em")
+    if args.sticking and args.min_duration > 1:
+        raise UsageError("--sticking and --min-duration above 1 cannot be combined")
+    if args.sticking and args.method == "svi":
+        raise UsageError("--method svi has no sticking sub-states; use --method em")
     out = _check_output(args.out, args.force)
     fit_svi = _svi_fitter() if args.method == "svi" else None
     if args.method == "svi" and fit_svi is None:
@@ -197,7 +204,8 @@ def run_fit(args: argparse.Namespace) -> int:
     demos = _load_demos(args.demos, args)
     fit_options = {"max_iter": args.max_iter}
     options = {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
-               "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration}
+               "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
+               "sticking": args.sticking}
     if args.phases == "auto":
         selection = select_phases(
             demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed,

@@ -19,6 +19,7 @@ from .batch import DemoBatch, pad_rows
 from .demonstration import Demonstration
 from .dynamics import LinearGaussianDynamics
 from .features import FeatureFunction, TransitionFeatures, resolve_features
+from .sticking import MOVING, SUBSTATES, WRENCH_CLASSES, StickingSubstate, initial_substates, slow_steps, without_sliding_friction
 from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import LogTransitionCache, SoftmaxTransitions
 from .wrench_observation import WrenchObservation, contact_coordinates
@@ -77,7 +78,8 @@ class InputDrivenARHMM(nn.Module):
     adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)``, ``mirror`` makes the dynamics of
     the two sides of a symmetric chamfer one phase, ``ordered`` makes the phases
     run left to right, ``min_duration`` makes each of them last a minimum number of
-    steps (:mod:`inference.duration`).
+    steps (:mod:`inference.duration`), ``sticking`` gives every phase a sub-state in
+    which the tool sticks (:mod:`phasemodels.sticking`).
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
@@ -101,6 +103,9 @@ class InputDrivenARHMM(nn.Module):
             the last phase of a demonstration, which its end may cut short. The
             transition row of a phase applies once it has lasted that long; posteriors,
             paths and samples stay in phases.
+        sticking: every phase also has a sticking sub-state, in which the tool rests
+            (one rest covariance for all phases) while it feels the phase's wrench;
+            posteriors, paths and samples stay in phases.
         init: k-means features for the first M-step: ``"motion"`` (state increments and
             wrench, standardised), ``"contact"`` (contact coordinates of the wrench, see
             :mod:`phasemodels.wrench_observation`), or ``"auto"`` (contact when the
@@ -121,6 +126,7 @@ class InputDrivenARHMM(nn.Module):
         mirror: str | None = None,
         ordered: bool = False,
         min_duration: int = 1,
+        sticking: bool = False,
         init: str = "auto",
         dtype: torch.dtype = torch.float64,
     ):
@@ -139,6 +145,12 @@ class InputDrivenARHMM(nn.Module):
         self.min_duration = check_min_duration(min_duration)
         if self.min_duration > 1 and not ordered:
             raise ValueError(f"min_duration={min_duration} needs ordered=True (phases that run left to right)")
+        if not isinstance(sticking, bool):
+            raise ValueError(f"sticking must be True or False, got {sticking!r}")
+        if sticking and self.min_duration > 1:
+            raise ValueError("sticking and min_duration > 1 cannot be combined")
+        self.sticking = sticking
+        self.sticking_state: StickingSubstate | None = None
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
         self.transitions: SoftmaxTransitions | None = None
@@ -150,6 +162,22 @@ class InputDrivenARHMM(nn.Module):
     def num_states(self) -> int:
         """Number of phases (the name inference uses)."""
         return self.n_phases
+
+    @property
+    def states_per_phase(self) -> int:
+        """HMM states per phase (:mod:`inference.substates`): 2 with ``sticking``, else 1."""
+        return SUBSTATES if self.sticking else 1
+
+    @property
+    def num_hmm_states(self) -> int:
+        """States of the HMM the potentials are over: ``n_phases * states_per_phase``."""
+        return self.n_phases * self.states_per_phase
+
+    @property
+    def _num_classes(self) -> int:
+        """Classes of the emission terms besides the dynamics: per phase, or (with
+        ``sticking``) a sticking and a moving class per phase."""
+        return self.n_phases * (WRENCH_CLASSES if self.sticking else 1)
 
     @property
     def is_built(self) -> bool:
@@ -171,9 +199,11 @@ class InputDrivenARHMM(nn.Module):
         self.emissions = nn.ModuleList([LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)])
         if self.wrench_observation:
             self.emissions.append(
-                WrenchObservation(self.n_phases, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std)
+                WrenchObservation(self._num_classes, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std)
             )
         self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
+        if self.sticking:
+            self.sticking_state = StickingSubstate(m, self.covariance_floor, self.dtype)
         self.register_buffer("goal", torch.zeros(m, dtype=self.dtype))
         if self.mirror is not None:
             self.register_buffer("state_flips", flip_mask(self.state_names, self.mirror))
@@ -229,11 +259,14 @@ class InputDrivenARHMM(nn.Module):
         can lump neighbours; restarts try both and keep the better fit.
         """
         mask = data.mask
-        for component in self.emissions:
+        for component in self._components():
             component.set_prior(data)
         self.transitions.set_prior(data.features[mask])
         self.goal = data.batch.goal.mean(0)
-        points = self._initial_points(data)
+        if self.sticking:  # the tool sticks or rests on the slowest steps
+            slow = slow_steps(data.increment[mask], generator)
+            self.sticking_state.set_bound(data, slow)
+        points = self._initial_points(data, generator)
         if self.ordered and generator.initial_seed() % 2 == 1:
             padded = points.new_zeros(*mask.shape, points.shape[-1])
             padded[mask] = points
@@ -246,69 +279,111 @@ class InputDrivenARHMM(nn.Module):
             rank = torch.empty_like(labels[: self.n_phases])
             rank[mean_time.argsort()] = torch.arange(self.n_phases, device=labels.device)
             labels = rank[labels]
-        self.m_step(data, _hard_posterior(labels, mask, self.n_phases, self.dtype, self.transitions.allowed))
+        allowed = self.transitions.allowed
+        if self.sticking:
+            phases, padded_slow = torch.zeros(mask.shape, dtype=labels.dtype, device=labels.device), torch.zeros_like(mask)
+            phases[mask], padded_slow[mask] = labels, slow
+            labels = SUBSTATES * labels + initial_substates(phases, padded_slow)[mask]
+            allowed = self.sticking_state.joint_allowed(allowed)
+        self.m_step(data, _hard_posterior(labels, mask, self.num_hmm_states, self.dtype, allowed))
 
-    def _initial_points(self, data: PreparedData) -> Tensor:
-        """Per-step features that k-means clusters for the first M-step."""
+    def _initial_points(self, data: PreparedData, generator: torch.Generator) -> Tensor:
+        """Per-step features that k-means clusters for the first M-step (with ``sticking``,
+        contact coordinates of the wrench less the sliding friction)."""
         mask = data.mask
         contact = self.init == "contact" or (self.init == "auto" and self.wrench_observation)
         if contact:
+            wrench = data.wrench[mask]
+            if self.sticking:
+                wrench = without_sliding_friction(wrench, data.increment[mask], self.state_names, self.wrench_names, generator)
             observation = next((c for c in self.emissions if isinstance(c, WrenchObservation)), None)
             if observation is not None:
-                return observation.contact_coordinates(data.wrench[mask])[0]
-            return contact_coordinates(data.wrench[mask])[0]
+                return observation.contact_coordinates(wrench)[0]
+            return contact_coordinates(wrench)[0]
         points = torch.cat([data.increment[mask], data.wrench[mask]], -1)
         return (points - points.mean(0)) / points.std(0).clamp_min(torch.finfo(points.dtype).tiny)
 
     def potentials(self, data: PreparedData) -> HMMPotentials:
-        """Log potentials of every demonstration in ``data``."""
+        """Log potentials of every demonstration in ``data``, over the :attr:`num_hmm_states` states."""
         likelihoods = [component.log_likelihood(data) for component in self.emissions]
+        if self.sticking:
+            stick = self.sticking_state
+            likelihoods = [stick.joint_log_likelihood(likelihoods[0], data), *map(stick.state_terms, likelihoods[1:])]
         early = [value for value, c in zip(likelihoods, self.emissions) if c.observed_early]
         return HMMPotentials(
-            self.transitions.log_initial(data.features[:, 0]),
-            self.transitions.log_transition(data.transition_features, data.log_transition_cache),
+            self._log_initial(data.features[:, 0]),
+            self._log_transition(data.transition_features, data.log_transition_cache),
             reduce(operator.add, likelihoods),  # not sum(): 0 + x would copy a single term
             data.mask,
             reduce(operator.add, early) if early else None,
         )
 
+    def _log_initial(self, features: Tensor) -> Tensor:
+        log_initial = self.transitions.log_initial(features)
+        return self.sticking_state.joint_log_initial(log_initial) if self.sticking else log_initial
+
+    def _log_transition(self, features: Tensor, cache: LogTransitionCache | None = None) -> Tensor:
+        log_transition = self.transitions.log_transition(features, cache)
+        return self.sticking_state.joint_log_transition(log_transition) if self.sticking else log_transition
+
     def m_step(self, data: PreparedData, posterior: Posterior) -> None:
         """Closed-form dynamics update and Newton transition update from the posteriors.
 
         The posteriors are zero on padded steps (as :mod:`inference` returns them), so the
-        transition update takes every step of the batch: padding adds exact zeros.
+        transition update takes every step of the batch: padding adds exact zeros. With
+        ``sticking`` they are over states: the dynamics take the moving sub-states, the
+        other emission terms their classes (:mod:`phasemodels.sticking`), the
+        transitions the phases.
         """
-        for component in self.emissions:
-            component.m_step(data, posterior.gamma)
-        self.transitions.m_step(
-            data.features[:, 0], posterior.gamma[:, 0], data.transition_features, posterior.xi, data.log_transition_cache
-        )
+        gamma, xi, moving = posterior.gamma, posterior.xi, posterior.gamma
+        if self.sticking:
+            k, s = self.n_phases, SUBSTATES
+            joint_gamma, joint_xi = gamma.unflatten(-1, (k, s)), xi.unflatten(-1, (k, s)).unflatten(-3, (k, s))
+            self.sticking_state.m_step(data, joint_gamma, joint_xi)
+            gamma, xi, moving = joint_gamma.sum(-1), joint_xi.sum((-1, -3)), joint_gamma[..., 0]
+        self.dynamics.m_step(data, moving)
+        weights = self.sticking_state.class_weights(posterior.gamma) if self.sticking else gamma
+        for component in self.emissions[1:]:
+            component.m_step(data, weights)
+        self.transitions.m_step(data.features[:, 0], gamma[:, 0], data.transition_features, xi, data.log_transition_cache)
 
     def log_prior(self) -> Tensor:
         """Log prior density of all parameters (what EM adds to the log-likelihood)."""
-        return sum(component.log_prior() for component in self.emissions) + self.transitions.log_prior()
+        return sum(component.log_prior() for component in self._components()) + self.transitions.log_prior()
+
+    def _components(self) -> list[nn.Module]:
+        """The emission terms and, with ``sticking``, the sticking sub-state."""
+        return [*self.emissions, *([self.sticking_state] if self.sticking else [])]
 
     # -- the inference.OnlineModel protocol ----------------------------------------------
 
+    # Over the S = num_hmm_states states (the phases, unless the model has sticking sub-states).
+
     def online_log_initial(self, observation: tuple) -> Tensor:
-        """``(K,)`` log p(rho_1 | z_1) for one live sample ``(state, wrench)``."""
-        return self.transitions.log_initial(self._online_steps(observation, observation).features[:, 0])[0]
+        """``(S,)`` log p(rho_1 | z_1) for one live sample ``(state, wrench)``."""
+        return self._log_initial(self._online_steps(observation, observation).features[:, 0])[0]
 
     def online_log_transition(self, observation: tuple) -> Tensor:
-        """``(K, K)`` log transition matrix driven by one live sample ``(state, wrench)``."""
-        return self.transitions.log_transition(self._online_steps(observation, observation).features)[0, 0]
+        """``(S, S)`` log transition matrix driven by one live sample ``(state, wrench)``."""
+        return self._log_transition(self._online_steps(observation, observation).features)[0, 0]
 
     def online_log_early_likelihood(self, observation: tuple) -> Tensor:
-        """``(K,)`` log density of what a step reveals at its first sample (the wrench term)."""
+        """``(S,)`` log density of what a step reveals at its first sample (the wrench term)."""
         steps = self._online_steps(observation, observation)
-        early = [c.log_likelihood(steps)[0, 0] for c in self.emissions if c.observed_early]
-        return sum(early) if early else steps.state.new_zeros(self.n_phases)
+        early = [self._state_terms(c.log_likelihood(steps))[0, 0] for c in self.emissions if c.observed_early]
+        return sum(early) if early else steps.state.new_zeros(self.num_hmm_states)
 
     def online_log_likelihood(self, previous: tuple, observation: tuple) -> Tensor:
-        """``(K,)`` log density of what the step from ``previous`` reveals with ``observation``."""
+        """``(S,)`` log density of what the step from ``previous`` reveals with ``observation``."""
         steps = self._online_steps(previous, observation)
-        late = [c.log_likelihood(steps)[0, 0] for c in self.emissions if not c.observed_early]
-        return sum(late)
+        dynamics = self.dynamics.log_likelihood(steps)
+        late = self.sticking_state.joint_log_likelihood(dynamics, steps) if self.sticking else dynamics
+        others = [self._state_terms(c.log_likelihood(steps)) for c in self.emissions[1:] if not c.observed_early]
+        return sum(others, late)[0, 0]
+
+    def _state_terms(self, log_likelihood: Tensor) -> Tensor:
+        """A non-dynamics emission term over the HMM states."""
+        return self.sticking_state.state_terms(log_likelihood) if self.sticking else log_likelihood
 
     def _online_steps(self, previous: tuple, observation: tuple) -> PreparedData:
         state = torch.stack([self._as_tensor(previous[0]), self._as_tensor(observation[0])])[None]
@@ -330,6 +405,8 @@ class InputDrivenARHMM(nn.Module):
 
         if self.min_duration > 1:
             raise NotImplementedError("the Pyro model has no minimum phase duration; fit with min_duration=1")
+        if self.sticking:
+            raise NotImplementedError("the Pyro model has no sticking sub-states; fit with sticking=False")
         return ARHMMPyroModel(self, self.prepare(data), bayesian=bayesian, priors=priors)
 
     def load_pyro_params(self, state: dict) -> None:
@@ -348,7 +425,7 @@ class InputDrivenARHMM(nn.Module):
         if count == "paper":
             return self.n_phases**2 + 2 * self.n_phases - 1
         if count == "model":
-            return sum(c.num_free_parameters() for c in self.emissions) + self.transitions.num_free_parameters()
+            return sum(c.num_free_parameters() for c in self._components()) + self.transitions.num_free_parameters()
         raise ValueError(f"count must be 'model' or 'paper', not {count!r}")
 
     @torch.no_grad()
@@ -363,7 +440,8 @@ class InputDrivenARHMM(nn.Module):
         """Draw demonstrations from the model, given their wrench sequences.
 
         The wrench is exogenous: ``wrench[n]`` is ``(L_n, w)``. The phase of step t is
-        drawn from the transition given phi(z_t), then s_{t+1} from phase dynamics.
+        drawn from the transition given phi(z_t), then s_{t+1} from phase dynamics (with
+        ``sticking``, from the rest dynamics at the steps whose drawn sub-state sticks or rests).
         ``initial_state`` is ``(m,)`` or ``(N, m)``; ``goal`` is needed by state features
         (default: the model's ``goal``). The ``phase`` of the last sample repeats the
         last step's.
@@ -379,6 +457,7 @@ class InputDrivenARHMM(nn.Module):
         goal_t = goal_t.expand(num, m)
         phases = torch.zeros(num, longest, dtype=torch.long)
         run = torch.zeros(num, dtype=torch.long)  # steps the current phase has lasted
+        substate = torch.zeros(num, dtype=torch.long)  # with sticking: moving, sticking or resting
         scale_tril = self.dynamics.scale_tril
         rows = torch.arange(num)
         eye = torch.eye(m, dtype=self.dtype)
@@ -392,13 +471,20 @@ class InputDrivenARHMM(nn.Module):
                 logits = self.transitions.log_transition(phi[:, None])[rows, 0, phases[:, t - 1]]
             drawn = torch.multinomial(logits.exp(), 1, generator=generator).squeeze(-1)
             phases[:, t] = drawn if t == 0 else torch.where(run < self.min_duration, phases[:, t - 1], drawn)
-            run = torch.where((t > 0) & (phases[:, t] == phases[:, t - 1]), run + 1, torch.ones_like(run))
+            stays = (t > 0) & (phases[:, t] == phases[:, t - 1])
+            run = torch.where(stays, run + 1, torch.ones_like(run))
             k = phases[:, t]
             inputs = torch.cat([steps.wrench[:, 0], torch.ones(num, 1, dtype=self.dtype)], -1)
             increment = torch.einsum("nij,nj->ni", self.dynamics.transition_matrix[k] - eye, steps.state[:, 0])
             increment = increment + torch.einsum("nij,nj->ni", self.dynamics.input_matrix[k], inputs)
             noise = torch.randn(num, m, 1, generator=generator, dtype=self.dtype)
             increment = increment + (scale_tril[k] @ noise).squeeze(-1)
+            if self.sticking:  # the sub-state: E on entering a phase, Q while it stays
+                stick = self.sticking_state
+                log_probs = torch.where(stays[:, None], stick.log_stay[substate], stick.log_entry_all)
+                substate = torch.multinomial(log_probs.exp(), 1, generator=generator).squeeze(-1)
+                rest = (stick.scale_tril @ noise).squeeze(-1)
+                increment = torch.where(substate[:, None] == MOVING, increment, rest)
             if self.mirror is not None:  # the reflection is its own inverse
                 signs = mirror_signs(state[:, t : t + 1], goal_t, self.mirror_axis)
                 increment = reflect(increment[:, None], signs, self.state_flips)[:, 0]
@@ -423,7 +509,8 @@ class InputDrivenARHMM(nn.Module):
 
     def extra_repr(self) -> str:
         duration = f", min_duration={self.min_duration}" if self.min_duration > 1 else ""
-        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}"
+        sticking = ", sticking=True" if self.sticking else ""
+        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}{sticking}"
 
     def _require_built(self) -> None:
         if not self.is_built:

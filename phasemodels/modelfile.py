@@ -56,8 +56,9 @@ STRUCTURE_OPTIONS = {
     "mirror": (str, type(None)),
     "ordered": (bool,),
     "min_duration": (int,),
+    "sticking": (bool,),
 }
-OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "min_duration": 1}
+OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "min_duration": 1, "sticking": False}
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "fit_summary", "load_model", "save_model"]
 
@@ -88,7 +89,7 @@ class ModelHeader:
         state_names, wrench_names, feature_names: the layout the model was fitted on.
         hyperparameters: ``l2``, ``ridge``, ``covariance_floor``.
         options: the structural constructor options (``wrench_observation``, ``wrench_min_std``,
-            ``mirror``, ``ordered``, ``min_duration``).
+            ``mirror``, ``ordered``, ``min_duration``, ``sticking``).
         dtype: ``"float64"`` or ``"float32"``.
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).

@@ -62,6 +62,8 @@ class FastPhaseFilter:
             raise ValueError(f"model: the fast filter knows the features {_FEATURES}, not {model.features.name!r}")
         if getattr(model, "min_duration", 1) != 1:
             raise ValueError("model: the fast filter has no minimum phase duration; use inference.PhaseFilter")
+        if getattr(model, "states_per_phase", 1) != 1:
+            raise ValueError("model: the fast filter has no sticking sub-states; use inference.PhaseFilter")
         kinds = [type(component) for component in model.emissions]
         if kinds not in ([LinearGaussianDynamics], [LinearGaussianDynamics, WrenchObservation]):
             raise ValueError(f"model: the fast filter knows dynamics and the wrench term, not {kinds}")

@@ -85,7 +85,8 @@ def complete_data_objective(model, data, posterior):
     potentials = model.potentials(data)
     mask = potentials.mask
     q = (posterior.gamma * potentials.log_likelihood.masked_fill(~mask[..., None], 0)).sum()
-    q = q + (posterior.gamma[:, 0] * potentials.log_initial).sum()
+    initial = posterior.gamma[:, 0]  # structural zeros (-inf) carry no weight
+    q = q + torch.where(initial > 0, initial * potentials.log_initial, torch.zeros_like(initial)).sum()
     log_transition = potentials.log_transition.masked_fill(~mask[:, 1:, None, None], 0)
     q = q + torch.where(posterior.xi > 0, posterior.xi * log_transition, torch.zeros_like(log_transition)).sum()
     return q + model.log_prior()

@@ -185,12 +185,20 @@ def test_m_step_is_the_optimum_of_the_expected_objective():
     best = complete_data_objective(model, data, posterior)
     state = {key: value.clone() for key, value in model.state_dict().items()}
     free = model.transitions.allowed & ~torch.eye(3, dtype=torch.bool)
-    # The transition rows: the gradient of the objective vanishes on the free weights.
-    weights = state["transitions.transition_weights"].clone().requires_grad_()
-    model.transitions.transition_weights = weights
-    (gradient,) = torch.autograd.grad(complete_data_objective(model, data, posterior), [weights])
-    # Newton stops at a decrement of 1e-10 relative: the gradient is far below 1e-6.
-    assert gradient[free].abs().max() < 1e-6
+    # The transition rows: Newton's decrement g^T (-H)^-1 g on the free weights (autograd's
+    # gradient and Hessian of the objective) is within the solver's stopping rule, 1e-10
+    # (1 + |objective|) per row, which the whole objective bounds from above.
+    weights = state["transitions.transition_weights"]
+
+    def objective(values):
+        model.transitions.transition_weights = weights.masked_scatter(free[..., None].expand_as(weights), values)
+        return complete_data_objective(model, data, posterior)
+
+    values = weights[free].flatten().clone()
+    gradient = torch.autograd.functional.jacobian(objective, values)
+    hessian = torch.autograd.functional.hessian(objective, values)
+    decrement = gradient @ torch.linalg.solve(-hessian, gradient)
+    assert 0 <= decrement <= 1e-10 * (3 + abs(best)), decrement
     model.load_state_dict(state)
     generator = torch.Generator().manual_seed(1)
     names = [key for key in state if key.endswith(("mean", "scale_tril", "input_matrix", "transition_matrix", "weights"))]
