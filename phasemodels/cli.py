@@ -163,6 +163,15 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300, help="EM iterations per restart (default 300)")
     parser.add_argument("--method", choices=("em", "svi"), default="em")
+    _model_option_arguments(parser)
+    parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
+    parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out")
+    _add_bag_topics(parser)
+
+
+def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
+    """The structural model options (fit and select)."""
     parser.add_argument("--wrench-observation", action="store_true",
                         help="model the wrench per phase (contact states become identifiable)")
     parser.add_argument("--wrench-min-std", type=_non_negative, default=0.0, metavar="STD",
@@ -175,11 +184,18 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
                              "of a demonstration (default 1)")
     parser.add_argument("--sticking", action="store_true",
                         help="every phase may begin with the tool sticking (at rest, feeling its own wrench) "
-                             "before it moves")
-    parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
-    parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
-    parser.add_argument("--force", action="store_true", help="replace an existing --out")
-    _add_bag_topics(parser)
+                             "and end with it at rest")
+
+
+def _model_options(args: argparse.Namespace) -> dict:
+    """The :class:`InputDrivenARHMM` options of :func:`_model_option_arguments`, checked."""
+    if args.min_duration > 1 and not args.ordered:
+        raise UsageError("--min-duration above 1 needs --ordered")
+    if args.sticking and args.min_duration > 1:
+        raise UsageError("--sticking and --min-duration above 1 cannot be combined")
+    return {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
+            "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
+            "sticking": args.sticking}
 
 
 def run_fit(args: argparse.Namespace) -> int:
@@ -189,12 +205,9 @@ def run_fit(args: argparse.Namespace) -> int:
     from phasemodels.modelfile import fit_summary, save_model
     from phasemodels.selection import select_phases
 
-    if args.min_duration > 1 and not args.ordered:
-        raise UsageError("--min-duration above 1 needs --ordered")
+    options = _model_options(args)
     if args.min_duration > 1 and args.method == "svi":
         raise UsageError("--method svi has no minimum phase duration; use --method em")
-    if args.sticking and args.min_duration > 1:
-        raise UsageError("--sticking and --min-duration above 1 cannot be combined")
     if args.sticking and args.method == "svi":
         raise UsageError("--method svi has no sticking sub-states; use --method em")
     out = _check_output(args.out, args.force)
@@ -203,9 +216,6 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--method svi: svi is not available yet")
     demos = _load_demos(args.demos, args)
     fit_options = {"max_iter": args.max_iter}
-    options = {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
-               "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
-               "sticking": args.sticking}
     if args.phases == "auto":
         selection = select_phases(
             demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed,
@@ -258,6 +268,7 @@ def _select_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300)
     parser.add_argument("--plot", metavar="FILE", help="write the criterion against K (png, pdf, svg, ...)")
+    _model_option_arguments(parser)
     _add_bag_topics(parser)
 
 
@@ -271,6 +282,7 @@ def run_select(args: argparse.Namespace) -> int:
         _check_figure_format(plot)
     if args.min_phases > args.max_phases:
         raise UsageError(f"--min-phases {args.min_phases} is above --max-phases {args.max_phases}")
+    options = _model_options(args)
     demos = _load_demos(args.demos, args)
     result = select_phases(
         demos,
@@ -282,6 +294,7 @@ def run_select(args: argparse.Namespace) -> int:
         args.count,
         min_phases=args.min_phases,
         fit_options={"max_iter": args.max_iter},
+        **options,
     )
     print(result.table.to_string(index=False))
     print(f"chosen K = {result.best} (by {args.criterion})")

@@ -19,7 +19,15 @@ from .batch import DemoBatch, pad_rows
 from .demonstration import Demonstration
 from .dynamics import LinearGaussianDynamics
 from .features import FeatureFunction, TransitionFeatures, resolve_features
-from .sticking import MOVING, SUBSTATES, WRENCH_CLASSES, StickingSubstate, initial_substates, slow_steps, without_sliding_friction
+from .sticking import (
+    MOVING,
+    SUBSTATES,
+    WRENCH_CLASSES,
+    StickingSubstate,
+    initial_substates,
+    slow_steps,
+    without_sliding_friction,
+)
 from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import LogTransitionCache, SoftmaxTransitions
 from .wrench_observation import WrenchObservation, contact_coordinates
@@ -78,8 +86,8 @@ class InputDrivenARHMM(nn.Module):
     adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)``, ``mirror`` makes the dynamics of
     the two sides of a symmetric chamfer one phase, ``ordered`` makes the phases
     run left to right, ``min_duration`` makes each of them last a minimum number of
-    steps (:mod:`inference.duration`), ``sticking`` gives every phase a sub-state in
-    which the tool sticks (:mod:`phasemodels.sticking`).
+    steps (:mod:`inference.duration`), ``sticking`` lets every phase begin with the
+    tool sticking and end with it at rest (:mod:`phasemodels.sticking`).
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
@@ -103,9 +111,9 @@ class InputDrivenARHMM(nn.Module):
             the last phase of a demonstration, which its end may cut short. The
             transition row of a phase applies once it has lasted that long; posteriors,
             paths and samples stay in phases.
-        sticking: every phase also has a sticking sub-state, in which the tool rests
-            (one rest covariance for all phases) while it feels the phase's wrench;
-            posteriors, paths and samples stay in phases.
+        sticking: every phase may begin with the tool sticking (at rest, with a wrench
+            class of its own) and end with it resting (at rest, with the moving wrench);
+            one rest covariance for all phases. Posteriors, paths and samples stay in phases.
         init: k-means features for the first M-step: ``"motion"`` (state increments and
             wrench, standardised), ``"contact"`` (contact coordinates of the wrench, see
             :mod:`phasemodels.wrench_observation`), or ``"auto"`` (contact when the
@@ -165,7 +173,7 @@ class InputDrivenARHMM(nn.Module):
 
     @property
     def states_per_phase(self) -> int:
-        """HMM states per phase (:mod:`inference.substates`): 2 with ``sticking``, else 1."""
+        """HMM states per phase (:mod:`inference.substates`): 3 with ``sticking``, else 1."""
         return SUBSTATES if self.sticking else 1
 
     @property
@@ -307,8 +315,8 @@ class InputDrivenARHMM(nn.Module):
         """Log potentials of every demonstration in ``data``, over the :attr:`num_hmm_states` states."""
         likelihoods = [component.log_likelihood(data) for component in self.emissions]
         if self.sticking:
-            stick = self.sticking_state
-            likelihoods = [stick.joint_log_likelihood(likelihoods[0], data), *map(stick.state_terms, likelihoods[1:])]
+            dynamics = self.sticking_state.joint_log_likelihood(likelihoods[0], data)
+            likelihoods = [dynamics, *map(self._state_terms, likelihoods[1:])]
         early = [value for value, c in zip(likelihoods, self.emissions) if c.observed_early]
         return HMMPotentials(
             self._log_initial(data.features[:, 0]),
@@ -340,7 +348,7 @@ class InputDrivenARHMM(nn.Module):
             k, s = self.n_phases, SUBSTATES
             joint_gamma, joint_xi = gamma.unflatten(-1, (k, s)), xi.unflatten(-1, (k, s)).unflatten(-3, (k, s))
             self.sticking_state.m_step(data, joint_gamma, joint_xi)
-            gamma, xi, moving = joint_gamma.sum(-1), joint_xi.sum((-1, -3)), joint_gamma[..., 0]
+            gamma, xi, moving = joint_gamma.sum(-1), joint_xi.sum((-1, -3)), joint_gamma[..., MOVING]
         self.dynamics.m_step(data, moving)
         weights = self.sticking_state.class_weights(posterior.gamma) if self.sticking else gamma
         for component in self.emissions[1:]:

@@ -1,41 +1,46 @@
-"""A sticking sub-state in every phase: the tool held at rest by its contact.
+"""Sticking and resting sub-states in every phase: the tool held still by its contact.
 
 A demonstrated contact phase often begins with the tool sticking: static friction
 holds it while the hand's force builds up, until it breaks away and slides (or it
-is pushed still into a corner for the whole phase). Sticking looks like neither
-the phase's sliding dynamics nor its sliding wrench (no friction force yet), so
-without a regime for it each stick of 0.3-0.5 s becomes a phase of its own and BIC
-chooses too many phases. With ``sticking`` every phase k has two sub-states, z = 0
-(moving: the phase's dynamics) and z = 1 (sticking):
+is pushed still into a corner for the whole phase); many phases also end with the
+tool at rest (a hold at the goal, a turn against its stop). Sticking looks like
+neither the phase's sliding dynamics nor its sliding wrench (no friction force
+yet), so without a regime for it each stick of 0.3-0.5 s becomes a phase of its
+own and BIC chooses too many phases. With ``sticking`` every phase k has three
+sub-states: z = 0 moving (the phase's dynamics), z = 1 sticking and z = 2 resting,
+the last two with
 
-    s_{t+1} - s_t | rho_t = k, z_t = 1  ~  N(0, Sigma_rest),
+    s_{t+1} - s_t | rho_t = k, z_t in {1, 2}  ~  N(0, Sigma_rest),
 
-one rest covariance for all phases. The other emission terms are per state: the
-wrench observation has a Gaussian for the sticking and one for the moving part of
-every phase (the sliding friction shifts the wrench). The sub-state has a chain of
-its own. At the first step and whenever the phase changes, ``z_t ~ E``; while the
-phase stays, a sticking tool breaks away with probability ``1 - q`` per step, and a
-moving one does not stick again within the phase. That order is what makes the
-phases identifiable: a phase that could move and then rest could pair any sliding
-wrench with a later resting one (the slide along a wall with the push into the next
-corner), which is as flexible as two phases. The model is the exact HMM on the 2K
-states (k, z), numbered ``2 k + z``, with
+one rest covariance for all phases. The other emission terms (the wrench
+observation) have two classes per phase: one for sticking, one for moving and
+resting (the friction of the slide is what the tool feels when it comes to rest).
+Within a phase the sub-state runs sticking -> moving -> resting, each step staying
+or moving on (the free rows of Q); at the first step and whenever the phase
+changes it is drawn from E, moving or sticking. That order makes the phases
+identifiable: if a phase could rest after it moved with a wrench of its own, it
+could pair any slide with a later push (the slide along a wall with the push into
+the next corner), as flexible as two phases. The model is the exact HMM on the 3K
+states (k, z), numbered ``3 k + z``, with
 
-    p(rho_t = j, z_t = b | rho_{t-1} = i, z_{t-1} = a, w_t) = P_ij(w_t) (Q_ab if i == j else E_b),
-    Q = [[1, 0], [1 - q, q]].
+    p(rho_t = j, z_t = b | rho_{t-1} = i, z_{t-1} = a, w_t) = P_ij(w_t) (Q_ab if i == j else E_b).
 
-The sub-state chain costs ``m (m + 1) / 2 + 2`` parameters for the whole model.
-The queries of :mod:`inference` report phases (``states_per_phase`` 2, see
-:mod:`inference.substates`).
+The sub-state chain costs ``m (m + 1) / 2 + 3`` parameters for the whole model,
+the second wrench class ``w + w (w + 1) / 2`` per phase. The queries of
+:mod:`inference` report phases (``states_per_phase`` 3, see :mod:`inference.substates`).
 
-The M-step is exact. Sigma_rest maximises the sticking-weighted Gaussian objective
-with the inverse-Wishart floor of :mod:`inference.regression`, subject to
+The M-step is exact. Sigma_rest maximises the objective of the sticking and resting
+steps with the inverse-Wishart floor of :mod:`inference.regression`, subject to
 ``Sigma_rest <= B`` (Loewner order), where B is the spread of the increments of the
-slowest steps at initialisation (:meth:`StickingSubstate.set_bound`): a resting
-tool moves no more than the slowest steps, so slow motion (a gentle descent) stays
-with the phases' dynamics. q and E are the MAP of their expected counts under a
-Dirichlet prior with one pseudo-count per free entry (which keeps a sub-state that
-the data never use possible).
+slowest steps at initialisation (:meth:`StickingSubstate.set_bound`): a still tool
+moves no more than the slowest steps, so slow motion (a gentle descent) stays with
+the phases' dynamics. The rows of Q and E are the MAP of their expected counts
+under a Dirichlet prior with one pseudo-count per free entry (which keeps a
+sub-state that the data never use possible).
+
+Initialisation (:class:`phasemodels.InputDrivenARHMM`) clusters the wrench less its
+component along the motion (:func:`without_sliding_friction`), so that the stick and
+the slide of one contact start in one phase.
 """
 
 from __future__ import annotations

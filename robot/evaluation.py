@@ -19,12 +19,14 @@ from phasemodels.selection import select_phases
 from .sim import simulate_demonstrations
 from .sim.scenes import make_scene
 
-IDENTIFIABLE = {"wrench_observation": True, "wrench_min_std": 0.2, "ordered": True}
+IDENTIFIABLE = {"wrench_observation": True, "wrench_min_std": 0.2, "ordered": True, "sticking": True}
 """Model options that make the phases of the simulated tasks identifiable (``mirror`` added per task).
 
 ``wrench_min_std`` 0.2: the simulated demonstrator's pressing force varies by about
 20 % between demonstrations (its stiffness and press-depth spreads), which two
-training demonstrations do not show within a phase.
+training demonstrations do not show within a phase. ``sticking``: the simulated
+hand pulls the tool along minimum-jerk segments that start and end at rest, so
+each contact phase begins with a stick (:mod:`phasemodels.sticking`).
 """
 
 

@@ -9,6 +9,8 @@ recursion with the same formulas on numpy arrays copied from the model once:
 * the optional wrench term ``log N(c(w_t); mu_k, Lambda_k) + log |dc/dw|``,
 * input-driven softmax transitions (with the ``ordered`` mask),
 * the optional mirror of every step about the goal,
+* the optional sticking and resting sub-states (:mod:`phasemodels.sticking`), filtered
+  on the model's states and reported in phases,
 
 and it is tested against :class:`inference.PhaseFilter` to 1e-10. It takes a
 snapshot of the parameters: build a new one after refitting. Models it does not
@@ -21,6 +23,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from phasemodels.sticking import MOVING
 
 __all__ = ["FastPhaseFilter"]
 
@@ -53,7 +57,10 @@ class FastPhaseFilter:
     """
 
     def __init__(self, model):
+        import torch
+
         from phasemodels.dynamics import LinearGaussianDynamics
+        from phasemodels.sticking import WRENCH_CLASSES
         from phasemodels.wrench_observation import WrenchObservation
 
         if not getattr(model, "is_built", False):
@@ -62,8 +69,6 @@ class FastPhaseFilter:
             raise ValueError(f"model: the fast filter knows the features {_FEATURES}, not {model.features.name!r}")
         if getattr(model, "min_duration", 1) != 1:
             raise ValueError("model: the fast filter has no minimum phase duration; use inference.PhaseFilter")
-        if getattr(model, "states_per_phase", 1) != 1:
-            raise ValueError("model: the fast filter has no sticking sub-states; use inference.PhaseFilter")
         kinds = [type(component) for component in model.emissions]
         if kinds not in ([LinearGaussianDynamics], [LinearGaussianDynamics, WrenchObservation]):
             raise ValueError(f"model: the fast filter knows dynamics and the wrench term, not {kinds}")
@@ -87,6 +92,14 @@ class FastPhaseFilter:
         self._initial_weights = _numpy(transitions.initial_weights)  # (K, D)
         self._transition_weights = _numpy(transitions.transition_weights)  # (K, K, D)
         self._allowed = transitions.allowed.cpu().numpy().astype(bool)
+        self._sticking = None
+        if model.sticking:
+            stick = model.sticking_state
+            rest_scale = _numpy(stick.scale_tril)
+            rest_constant = -np.log(np.diagonal(rest_scale)).sum() - 0.5 * dynamics.state_dim * math.log(2 * math.pi)
+            # The emission class of every state (3 k + z), through the model's own map.
+            classes = stick.state_terms(torch.arange(WRENCH_CLASSES * model.n_phases, dtype=torch.float64)).long().numpy()
+            self._sticking = (np.linalg.inv(rest_scale), rest_constant, _numpy(stick.log_stay), _numpy(stick.log_entry_all), classes)
         self._mirror = None
         if model.mirror is not None:
             self._mirror = (model.mirror_axis, model.state_flips.cpu().numpy(), model.wrench_flips.cpu().numpy())
@@ -106,36 +119,69 @@ class FastPhaseFilter:
         current, force, _ = self._step(state, wrench, state)
         phi = self._phi(current, force)
         if self._previous is None:
-            log_predicted = _log_softmax(_log_softmax(self._initial_weights @ phi))
+            log_predicted = self._joint_initial(_log_softmax(self._initial_weights @ phi))
         else:
             previous_state, previous_wrench = self._previous
-            late = self._dynamics(*self._step(previous_state, previous_wrench, state))
+            late = self._joint_dynamics(*self._step(previous_state, previous_wrench, state))
             joint = self._log_predicted + late
             evidence = _logsumexp(joint, 0)
             self._log_filtered = joint - evidence
             self.log_likelihood += float(evidence)
             log_transition = _log_softmax(np.where(self._allowed, self._transition_weights @ phi, -np.inf))
-            log_predicted = _logsumexp(self._log_filtered[:, None] + log_transition, 0)
-        early = self._wrench_term(force) if self._wrench is not None else np.zeros(self.num_states)
+            log_predicted = _logsumexp(self._log_filtered[:, None] + self._joint_transition(log_transition), 0)
+        early = self._joint_wrench(force) if self._wrench is not None else np.zeros_like(log_predicted)
         joint = log_predicted + early
         evidence = _logsumexp(joint, 0)
         self._log_predicted = joint - evidence
         self.log_likelihood += float(evidence)
         self._previous = (state, wrench)
         self.num_updates += 1
-        return np.exp(self._log_predicted)
+        return self.predicted
 
     @property
     def predicted(self) -> np.ndarray:
         """``(K,)`` p(rho_t | z_1..z_t)."""
         if self._log_predicted is None:
             raise RuntimeError("no sample yet: call update() first")
-        return np.exp(self._log_predicted)
+        return self._phases(np.exp(self._log_predicted))
 
     @property
     def filtered(self) -> np.ndarray | None:
         """``(K,)`` p(rho_{t-1} | z_1..z_t), or ``None`` before the second sample."""
-        return None if self._log_filtered is None else np.exp(self._log_filtered)
+        return None if self._log_filtered is None else self._phases(np.exp(self._log_filtered))
+
+    # With sticking the recursion runs on the 3K states (k, z) and reports phases.
+
+    def _phases(self, probabilities: np.ndarray) -> np.ndarray:
+        return probabilities if self._sticking is None else probabilities.reshape(self.num_states, -1).sum(-1)
+
+    def _joint_initial(self, log_initial: np.ndarray) -> np.ndarray:
+        if self._sticking is None:
+            return log_initial
+        return (log_initial[:, None] + self._sticking[3]).reshape(-1)
+
+    def _joint_transition(self, log_transition: np.ndarray) -> np.ndarray:
+        if self._sticking is None:
+            return log_transition
+        _, _, log_stay, log_entry, _ = self._sticking
+        k, per_phase = self.num_states, log_stay.shape[0]
+        within = np.eye(k, dtype=bool)[:, None, :, None]
+        substates = np.where(within, log_stay[None, :, None, :], log_entry)  # (K, S, K, S)
+        return (log_transition[:, None, :, None] + substates).reshape(per_phase * k, per_phase * k)
+
+    def _joint_dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray) -> np.ndarray:
+        moving = self._dynamics(current, force, increment)
+        if self._sticking is None:
+            return moving
+        whiten, constant, log_stay = self._sticking[:3]
+        whitened = whiten @ increment
+        states = np.full((self.num_states, log_stay.shape[0]), -0.5 * float(whitened @ whitened) + constant)
+        states[:, MOVING] = moving  # every other sub-state is at rest
+        return states.reshape(-1)
+
+    def _joint_wrench(self, force: np.ndarray) -> np.ndarray:
+        term = self._wrench_term(force)
+        return term if self._sticking is None else term[self._sticking[4]]
 
     def _step(self, current: np.ndarray, force: np.ndarray, following: np.ndarray):
         """The step ``current -> following`` driven by ``force``, mirrored like the model does."""

@@ -77,7 +77,10 @@ def test_bad_phase_order_raises():
 # -- the fast filter ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("options", [OPTIONS, {}], ids=["wrench+mirror+ordered", "paper"])
+@pytest.mark.parametrize(
+    "options", [OPTIONS, {}, dict(OPTIONS, sticking=True), dict(sticking=True)],
+    ids=["wrench+mirror+ordered", "paper", "wrench+mirror+ordered+sticking", "sticking"],
+)
 def test_fast_filter_equals_the_torch_filter(valley_model, options):
     demos, model, _ = valley_model
     if options != OPTIONS:

@@ -12,7 +12,6 @@ import inference
 import phasemodels as pm
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
-from robot.fast_filter import FastPhaseFilter
 from test_cli import phasemodels
 from test_components import fitted_model
 from test_m_steps import complete_data_objective
@@ -195,6 +194,9 @@ def test_model_file_round_trip_and_flag(tmp_path, sticking_model):
                        "--restarts", "1", "--max-iter", "5", "--no-primitives", "--out", str(out), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert load_model(out)[1].options["sticking"] is True
+    selected = phasemodels("select", *files, "--max-phases", "2", "--restarts", "1", "--max-iter", "5",
+                           "--wrench-observation", "--ordered", "--sticking", cwd=tmp_path)
+    assert selected.returncode == 0 and "chosen K" in selected.stdout, selected.stderr
     refused = phasemodels("fit", *files, "--phases", "2", "--ordered", "--sticking", "--min-duration", "3",
                           "--out", str(tmp_path / "no.safetensors"), cwd=tmp_path)
     assert refused.returncode == 2 and "--sticking" in refused.stderr and not (tmp_path / "no.safetensors").exists()
@@ -208,5 +210,3 @@ def test_options_are_checked(sticking_model):
     model, demos = sticking_model
     with pytest.raises(NotImplementedError, match="sticking"):
         model.pyro_model(demos)
-    with pytest.raises(ValueError, match="sticking"):
-        FastPhaseFilter(model)
