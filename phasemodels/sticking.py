@@ -82,11 +82,6 @@ class StickingSubstate(nn.Module):
         return self.scale_tril @ self.scale_tril.T
 
     @property
-    def bound(self) -> Tensor:
-        """``(m, m)`` B, the largest Sigma_rest (in the Loewner order)."""
-        return self.bound_tril @ self.bound_tril.T
-
-    @property
     def log_stay(self) -> Tensor:
         """``(3, 3)`` log Q over (moving, sticking, resting) while the phase stays."""
         never = torch.tensor(-math.inf, dtype=self.log_entry.dtype, device=self.log_entry.device)
@@ -109,7 +104,8 @@ class StickingSubstate(nn.Module):
         self.prior_scale = scale * torch.eye(self.state_dim, dtype=increments.dtype, device=increments.device)
 
     def set_bound(self, data, resting: Tensor) -> None:
-        """B from the second moment of the increments of the ``resting (n,)`` valid steps (floored)."""
+        """B, the largest Sigma_rest (``bound_tril`` is its Cholesky factor): the second moment of
+        the increments of the ``resting (n,)`` valid steps (floored)."""
         increments = data.increment[data.mask][resting]
         moment = (increments.T @ increments + self.prior_scale) / max(increments.shape[0], 1)
         self.bound_tril = torch.linalg.cholesky(0.5 * (moment + moment.T))
