@@ -271,7 +271,7 @@ class InputDrivenARHMM(nn.Module):
             component.set_prior(data)
         self.transitions.set_prior(data.features[mask])
         self.goal = data.batch.goal.mean(0)
-        if self.sticking:  # the tool sticks or rests on the slowest steps
+        if self.sticking:  # the tool sticks or rests on the slowest steps (sticking.slow_steps)
             slow = slow_steps(data.increment[mask], generator)
             self.sticking_state.set_bound(data, slow)
         points = self._initial_points(data, generator)

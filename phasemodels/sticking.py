@@ -59,6 +59,8 @@ MOVING, STICKING, RESTING = 0, 1, 2  # the sub-states of a phase
 SUBSTATES = 3
 WRENCH_CLASSES = 2  # per phase: 0 for moving and resting, 1 for sticking
 _WRENCH_CLASS = (0, 1, 0)  # of each sub-state
+# Log speeds are clustered into rest, slow and fast motion: the slowest cluster is at rest.
+SPEED_CLUSTERS = 3
 PSEUDO_COUNT = 1.0  # Dirichlet prior of every free row: concentration 1 + PSEUDO_COUNT per free entry
 
 
@@ -131,7 +133,8 @@ class StickingSubstate(nn.Module):
     def class_weights(gamma: Tensor) -> Tensor:
         """``(..., 2K)`` posterior weights of a term's classes from state posteriors ``(..., 3K)``."""
         states = gamma.unflatten(-1, (-1, SUBSTATES))
-        return torch.stack([states[..., MOVING] + states[..., RESTING], states[..., STICKING]], -1).flatten(-2)
+        classes = torch.tensor(_WRENCH_CLASS, device=gamma.device)
+        return states.new_zeros(*states.shape[:-1], WRENCH_CLASSES).index_add_(-1, classes, states).flatten(-2)
 
     def joint_log_initial(self, log_initial: Tensor) -> Tensor:
         """``(..., 3K)`` log p(rho_1, z_1) from the phases' ``(..., K)``."""
@@ -191,10 +194,10 @@ def _log_map_probabilities(counts: Tensor) -> Tensor:
 
 
 def slow_steps(increments: Tensor, generator: torch.Generator) -> Tensor:
-    """``(n,)`` bool: the slower of two k-means clusters of log speed (every coordinate standardised)."""
+    """``(n,)`` bool: the slowest of ``SPEED_CLUSTERS`` k-means clusters of log speed (every coordinate standardised)."""
     tiny = torch.finfo(increments.dtype).tiny
     speed = (increments / increments.std(0).clamp_min(tiny)).norm(dim=-1)
-    clusters = kmeans(speed.clamp_min(tiny).log()[:, None], SUBSTATES, generator)
+    clusters = kmeans(speed.clamp_min(tiny).log()[:, None], SPEED_CLUSTERS, generator)
     return clusters.labels == clusters.centres[:, 0].argmin()
 
 
@@ -207,8 +210,8 @@ def without_sliding_friction(
     contact's normal load, as on the sticking steps of the same contact: clustering
     it finds contact states rather than stick and slide. Force pairs with the position
     coordinates (x, y, z) and torque with the rotation coordinates (rx, ry, rz), each
-    where the layout has them; a pair is moving on the faster of its two clusters of
-    speed (:func:`slow_steps`).
+    where the layout has them; a pair is moving on the steps that are not its slowest
+    (:func:`slow_steps`).
     """
     wrench = wrench.clone()
     for motion_names, load_names in ((POSITION_NAMES, FORCE_NAMES), (ROTATION_NAMES, TORQUE_NAMES)):

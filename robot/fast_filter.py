@@ -21,6 +21,7 @@ know (a custom feature function, other emission terms) raise ``ValueError``; use
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,6 +43,17 @@ def _logsumexp(values: np.ndarray, axis: int) -> np.ndarray:
     top = np.max(values, axis=axis, keepdims=True)
     top = np.where(np.isfinite(top), top, 0.0)
     return np.squeeze(top, axis) + np.log(np.sum(np.exp(values - top), axis=axis))
+
+
+class _Sticking(NamedTuple):
+    """A snapshot of the model's sticking sub-states (:mod:`phasemodels.sticking`)."""
+
+    whiten: np.ndarray  # (m, m) inverse Cholesky factor of Sigma_rest
+    constant: float  # the rest density's normaliser
+    per_phase: int  # S, sub-states per phase
+    log_entry: np.ndarray  # (S,) log E
+    substates: np.ndarray  # (K, S, K, S) the sub-state part of every state transition
+    classes: np.ndarray  # (K S,) the wrench class of every state
 
 
 def _numpy(tensor) -> np.ndarray:
@@ -99,7 +111,16 @@ class FastPhaseFilter:
             rest_constant = -np.log(np.diagonal(rest_scale)).sum() - 0.5 * dynamics.state_dim * math.log(2 * math.pi)
             # The emission class of every state (3 k + z), through the model's own map.
             classes = stick.state_terms(torch.arange(WRENCH_CLASSES * model.n_phases, dtype=torch.float64)).long().numpy()
-            self._sticking = (np.linalg.inv(rest_scale), rest_constant, _numpy(stick.log_stay), _numpy(stick.log_entry_all), classes)
+            k, log_stay, log_entry = model.n_phases, _numpy(stick.log_stay), _numpy(stick.log_entry_all)
+            within = np.eye(k, dtype=bool)[:, None, :, None]
+            self._sticking = _Sticking(
+                whiten=np.linalg.inv(rest_scale),
+                constant=rest_constant,
+                per_phase=log_stay.shape[0],
+                log_entry=log_entry,
+                substates=np.where(within, log_stay[None, :, None, :], log_entry),  # (K, S, K, S)
+                classes=classes,
+            )
         self._mirror = None
         if model.mirror is not None:
             self._mirror = (model.mirror_axis, model.state_flips.cpu().numpy(), model.wrench_flips.cpu().numpy())
@@ -158,30 +179,27 @@ class FastPhaseFilter:
     def _joint_initial(self, log_initial: np.ndarray) -> np.ndarray:
         if self._sticking is None:
             return log_initial
-        return (log_initial[:, None] + self._sticking[3]).reshape(-1)
+        return (log_initial[:, None] + self._sticking.log_entry).reshape(-1)
 
     def _joint_transition(self, log_transition: np.ndarray) -> np.ndarray:
         if self._sticking is None:
             return log_transition
-        _, _, log_stay, log_entry, _ = self._sticking
-        k, per_phase = self.num_states, log_stay.shape[0]
-        within = np.eye(k, dtype=bool)[:, None, :, None]
-        substates = np.where(within, log_stay[None, :, None, :], log_entry)  # (K, S, K, S)
-        return (log_transition[:, None, :, None] + substates).reshape(per_phase * k, per_phase * k)
+        size = self._sticking.per_phase * self.num_states
+        return (log_transition[:, None, :, None] + self._sticking.substates).reshape(size, size)
 
     def _joint_dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray) -> np.ndarray:
         moving = self._dynamics(current, force, increment)
         if self._sticking is None:
             return moving
-        whiten, constant, log_stay = self._sticking[:3]
-        whitened = whiten @ increment
-        states = np.full((self.num_states, log_stay.shape[0]), -0.5 * float(whitened @ whitened) + constant)
+        sticking = self._sticking
+        whitened = sticking.whiten @ increment
+        states = np.full((self.num_states, sticking.per_phase), -0.5 * float(whitened @ whitened) + sticking.constant)
         states[:, MOVING] = moving  # every other sub-state is at rest
         return states.reshape(-1)
 
     def _joint_wrench(self, force: np.ndarray) -> np.ndarray:
         term = self._wrench_term(force)
-        return term if self._sticking is None else term[self._sticking[4]]
+        return term if self._sticking is None else term[self._sticking.classes]
 
     def _step(self, current: np.ndarray, force: np.ndarray, following: np.ndarray):
         """The step ``current -> following`` driven by ``force``, mirrored like the model does."""
