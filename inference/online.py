@@ -21,6 +21,10 @@ class OnlineModel(Protocol):
     ``min_duration`` above 1 (:mod:`inference.duration`) is filtered on its expanded
     states and reported in phases; so is a model with several states per phase
     (:mod:`inference.substates`), whose online potentials are over its states.
+    A model whose step density depends on more than the previous observation has an
+    ``online_history`` h above 1: it gets the h - 1 observations before ``previous``
+    as ``earlier`` (oldest first), a run's first observation repeated before its
+    start, as the offline model takes the tool at rest before its first sample.
     """
 
     num_states: int
@@ -53,11 +57,13 @@ class PhaseFilter:
         self.model = model
         self._min_duration = model_min_duration(model)
         self._states_per_phase = self._min_duration * model_states_per_phase(model)  # one of them is 1
+        self._history = getattr(model, "online_history", 1)
         self.reset()
 
     def reset(self) -> None:
         """Forget all samples; the next update is the first of a new run."""
         self._previous: Any = None
+        self._earlier: list[Any] = []  # the online_history - 1 observations before the previous one
         self._log_predicted: Tensor | None = None
         self._log_filtered: Tensor | None = None
         self.log_likelihood = 0.0
@@ -69,7 +75,8 @@ class PhaseFilter:
         if self._previous is None:
             log_predicted = torch.log_softmax(expand_initial(model.online_log_initial(observation), d), -1)
         else:
-            log_likelihood = expand_likelihood(model.online_log_likelihood(self._previous, observation), d)
+            earlier = {"earlier": tuple(self._earlier)} if self._history > 1 else {}
+            log_likelihood = expand_likelihood(model.online_log_likelihood(self._previous, observation, **earlier), d)
             self._log_filtered, evidence = filter_update(self._log_predicted, log_likelihood)
             self.log_likelihood += float(evidence)
             log_transition = expand_transition(model.online_log_transition(observation), d)
@@ -77,6 +84,9 @@ class PhaseFilter:
         early = expand_likelihood(model.online_log_early_likelihood(observation), d)
         self._log_predicted, evidence = filter_update(log_predicted, early)
         self.log_likelihood += float(evidence)
+        if self._history > 1:
+            first = self._previous is None
+            self._earlier = [observation] * (self._history - 1) if first else self._earlier[1:] + [self._previous]
         self._previous = observation
         self.num_updates += 1
         return self.predicted

@@ -110,13 +110,8 @@ def prediction_error_matrix(model: InputDrivenARHMM, demos, labels: np.ndarray) 
     """``(K, K)``: ``[j, i]`` mean |s_{t+1}(theta_i) - s_{t+1}|^2 over the steps labelled j."""
     data = model.prepare(demos)
     mask = data.mask
-    state, wrench, increment = data.state[mask], data.wrench[mask], data.increment[mask]
-    inputs = torch.cat([wrench, torch.ones_like(wrench[:, :1])], -1)
-    eye = torch.eye(state.shape[-1], dtype=state.dtype)
-    dynamics = model.dynamics
-    predicted = torch.einsum("kij,nj->nki", dynamics.transition_matrix - eye, state)
-    predicted = predicted + torch.einsum("kij,nj->nki", dynamics.input_matrix, inputs)
-    squared = ((predicted - increment[:, None]) ** 2).sum(-1).numpy()  # (n, K)
+    predicted = model.dynamics.mean_increment(data)[mask]  # (n, K, m)
+    squared = ((predicted - data.increment[mask][:, None]) ** 2).sum(-1).numpy()  # (n, K)
     flat = labels[mask.numpy()]
     return np.stack([squared[flat == j].mean(0) if np.any(flat == j) else np.full(model.n_phases, np.nan)
                      for j in range(model.n_phases)])

@@ -185,6 +185,9 @@ def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sticking", action="store_true",
                         help="every phase may begin with the tool sticking (at rest, feeling its own wrench) "
                              "and end with it at rest")
+    parser.add_argument("--dynamics-order", type=_positive, default=1, metavar="P",
+                        help="each step of a phase's dynamics depends on the P samples before it "
+                             "(2: also on the velocity it carries; default 1, the paper's)")
 
 
 def _model_options(args: argparse.Namespace) -> dict:
@@ -195,7 +198,7 @@ def _model_options(args: argparse.Namespace) -> dict:
         raise UsageError("--sticking and --min-duration above 1 cannot be combined")
     return {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
             "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
-            "sticking": args.sticking}
+            "sticking": args.sticking, "dynamics_order": args.dynamics_order}
 
 
 def run_fit(args: argparse.Namespace) -> int:
@@ -210,6 +213,8 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--method svi has no minimum phase duration; use --method em")
     if args.sticking and args.method == "svi":
         raise UsageError("--method svi has no sticking sub-states; use --method em")
+    if args.dynamics_order > 1 and args.method == "svi":
+        raise UsageError("--method svi has first-order dynamics only; use --method em")
     out = _check_output(args.out, args.force)
     fit_svi = _svi_fitter() if args.method == "svi" else None
     if args.method == "svi" and fit_svi is None:

@@ -22,11 +22,7 @@ def prediction_error_matrix(model, demos: Sequence[Demonstration]) -> Tensor:
     """
     data = model.prepare(list(demos))
     mask = data.mask
-    dynamics = model.dynamics
-    eye = torch.eye(dynamics.state_dim, dtype=data.state.dtype, device=data.state.device)
-    inputs = torch.cat([data.wrench, torch.ones_like(data.wrench[..., :1])], -1)
-    predicted = torch.einsum("kij,ntj->ntki", dynamics.transition_matrix - eye, data.state)
-    predicted = predicted + torch.einsum("kij,ntj->ntki", dynamics.input_matrix, inputs)
+    predicted = model.dynamics.mean_increment(data)
     errors = (predicted - data.increment[:, :, None, :]).square().sum(-1)[mask]  # (n, K): phase i's error
     labels = inference.viterbi(model, list(demos))[mask]
     one_hot = torch.nn.functional.one_hot(labels, model.n_phases).to(errors.dtype)  # (n, K): assigned phase j

@@ -1,6 +1,16 @@
 """Linear-Gaussian autoregressive dynamics, one per phase.
 
     s_{t+1} | s_t, a_t, rho_t = k  ~  N(A_k s_t + B_k a_t, Sigma_k),   a_t = [w_t, 1]
+
+With ``order`` p above 1 the step also depends on the p - 1 increments before it,
+
+    s_{t+1} - s_t | ...  ~  N((A_k - I) s_t + sum_{j<p} C_kj (s_{t-j+1} - s_{t-j}) + B_k a_t, Sigma_k),
+
+an AR(p) model in s: the velocity a phase carries into a step, so one phase can
+follow a hand that speeds up and slows down (the bell-shaped velocity of a
+minimum-jerk reach) instead of splitting it into an accelerating and a
+decelerating phase. Before a demonstration's first sample the tool is taken at
+rest (the missing increments are zero), offline and online alike.
 """
 
 from __future__ import annotations
@@ -14,25 +24,37 @@ from inference import linear_gaussian_log_prior, padded_weighted_linear_regressi
 
 
 def linear_gaussian_log_density(
-    transition_matrix: Tensor, input_matrix: Tensor, scale_tril: Tensor, state: Tensor, wrench: Tensor, increment: Tensor
+    transition_matrix: Tensor,
+    input_matrix: Tensor,
+    scale_tril: Tensor,
+    state: Tensor,
+    wrench: Tensor,
+    increment: Tensor,
+    lag_matrix: Tensor | None = None,
+    lags: Tensor | None = None,
 ) -> Tensor:
-    """``(N, T, K)`` log N(s_{t+1}; A_k s_t + B_k [w_t, 1], Sigma_k) for every step and phase.
+    """``(N, T, K)`` log N(s_{t+1}; A_k s_t + C_k l_t + B_k [w_t, 1], Sigma_k) for every step and phase.
 
     Args:
         transition_matrix: ``(K, m, m)`` A_k.
         input_matrix: ``(K, m, w + 1)`` B_k (its last column is the offset).
         scale_tril: ``(K, m, m)`` Cholesky factors of Sigma_k.
         state: ``(N, T, m)`` s_t; wrench: ``(N, T, w)`` w_t; increment: ``(N, T, m)`` s_{t+1} - s_t.
+        lag_matrix: ``(K, m, l)`` C_k, with ``lags (N, T, l)`` l_t, the earlier increments
+            (both or neither).
     """
     num_phases, dim = transition_matrix.shape[0], state.shape[-1]
-    # The whitened residual L_k^{-1} (Delta s - (A_k - I) s - B_k a) is linear in the stacked
-    # columns z = [s, w, 1, Delta s]. Predicting the increment, not s_{t+1}, keeps large
-    # absolute positions from costing precision.
+    # The whitened residual L_k^{-1} (Delta s - (A_k - I) s - C_k l - B_k a) is linear in the
+    # stacked columns z = [s, l, w, 1, Delta s]. Predicting the increment, not s_{t+1}, keeps
+    # large absolute positions from costing precision.
     eye = torch.eye(dim, dtype=state.dtype, device=state.device)
-    residual_map = torch.cat([eye - transition_matrix, -input_matrix, eye.expand(num_phases, dim, dim)], -1)
+    regressors, regressor_map = state, eye - transition_matrix
+    if lag_matrix is not None:
+        regressors, regressor_map = torch.cat([state, lags], -1), torch.cat([regressor_map, -lag_matrix], -1)
+    residual_map = torch.cat([regressor_map, -input_matrix, eye.expand(num_phases, dim, dim)], -1)
     whitening = torch.linalg.solve_triangular(scale_tril, residual_map, upper=False)  # (K, m, q)
     constant = -torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1) - 0.5 * dim * math.log(2 * math.pi)
-    return whitened_residual_log_density(state, wrench, increment, whitening, constant)
+    return whitened_residual_log_density(regressors, wrench, increment, whitening, constant)
 
 
 class LinearGaussianDynamics(nn.Module):
@@ -44,16 +66,27 @@ class LinearGaussianDynamics(nn.Module):
     floor is ``covariance_floor`` times the variance of the state increments.
     """
 
-    def __init__(self, num_phases: int, state_dim: int, wrench_dim: int, ridge: float, covariance_floor: float, dtype: torch.dtype):
+    def __init__(
+        self,
+        num_phases: int,
+        state_dim: int,
+        wrench_dim: int,
+        ridge: float,
+        covariance_floor: float,
+        dtype: torch.dtype,
+        order: int = 1,
+    ):
         super().__init__()
         self.num_phases, self.state_dim, self.wrench_dim = num_phases, state_dim, wrench_dim
-        self.ridge, self.covariance_floor = ridge, covariance_floor
+        self.ridge, self.covariance_floor, self.order = ridge, covariance_floor, order
         k, m, w = num_phases, state_dim, wrench_dim
         eye = torch.eye(m, dtype=dtype)
         self.register_buffer("transition_matrix", eye.expand(k, m, m).clone())
+        if order > 1:  # C_k: the earlier increments' coefficients, Delta s_{t-1} first
+            self.register_buffer("lag_matrix", torch.zeros(k, m, (order - 1) * m, dtype=dtype))
         self.register_buffer("input_matrix", torch.zeros(k, m, w + 1, dtype=dtype))
         self.register_buffer("scale_tril", eye.expand(k, m, m).clone())
-        self.register_buffer("prior_precision", torch.zeros(m + w, dtype=dtype))
+        self.register_buffer("prior_precision", torch.zeros(order * m + w, dtype=dtype))
         self.register_buffer("prior_scale", torch.zeros(m, m, dtype=dtype))
 
     @property
@@ -66,7 +99,7 @@ class LinearGaussianDynamics(nn.Module):
     def set_prior(self, data) -> None:
         """Scale the prior to the valid steps of ``data`` (a :class:`~phasemodels.model.PreparedData`)."""
         mask = data.mask
-        regressors, increments = torch.cat([data.state[mask], data.wrench[mask]], -1), data.increment[mask]
+        regressors, increments = torch.cat([data.regressors[mask], data.wrench[mask]], -1), data.increment[mask]
         tiny = torch.finfo(regressors.dtype).tiny
         variance = regressors.var(0)
         # A regressor that never varies still gets a proper (if weak) prior.
@@ -76,28 +109,42 @@ class LinearGaussianDynamics(nn.Module):
 
     def log_likelihood(self, data) -> Tensor:
         """``(N, T, K)`` log density of every step under every phase."""
+        lags = (self.lag_matrix, data.lags) if self.order > 1 else (None, None)
         return linear_gaussian_log_density(
-            self.transition_matrix, self.input_matrix, self.scale_tril, data.state, data.wrench, data.increment
+            self.transition_matrix, self.input_matrix, self.scale_tril, data.state, data.wrench, data.increment, *lags
         )
+
+    def mean_increment(self, data) -> Tensor:
+        """``(N, T, K, m)`` every phase's expected increment E[s_{t+1} - s_t] at every step."""
+        inputs = torch.cat([data.wrench, torch.ones_like(data.wrench[..., :1])], -1)
+        eye = torch.eye(self.state_dim, dtype=inputs.dtype, device=inputs.device)
+        mean = torch.einsum("kij,ntj->ntki", self.transition_matrix - eye, data.state)
+        mean = mean + torch.einsum("kij,ntj->ntki", self.input_matrix, inputs)
+        if self.order > 1:
+            mean = mean + torch.einsum("kij,ntj->ntki", self.lag_matrix, data.lags)
+        return mean
 
     def m_step(self, data, gamma: Tensor) -> None:
         """Closed-form MAP update from the valid steps of ``data`` and phase posteriors ``gamma (N, T, K)``."""
         fit = padded_weighted_linear_regression(
-            data.state, data.wrench, data.increment, gamma, data.mask, self.prior_precision, self.prior_scale, data.step_means
+            data.regressors, data.wrench, data.increment, gamma, data.mask, self.prior_precision, self.prior_scale, data.step_means
         )
-        m = self.state_dim
+        m, p = self.state_dim, self.order
         eye = torch.eye(m, dtype=gamma.dtype, device=gamma.device)
         self.transition_matrix = eye + fit.coefficients[:, :, :m]
-        self.input_matrix = torch.cat([fit.coefficients[:, :, m:], fit.intercepts[:, :, None]], -1)
+        if p > 1:
+            self.lag_matrix = fit.coefficients[:, :, m : p * m]
+        self.input_matrix = torch.cat([fit.coefficients[:, :, p * m :], fit.intercepts[:, :, None]], -1)
         self.scale_tril = torch.linalg.cholesky(fit.covariances)
 
     def log_prior(self) -> Tensor:
         """Log prior density of the current parameters (up to a constant)."""
         eye = torch.eye(self.state_dim, dtype=self.transition_matrix.dtype, device=self.transition_matrix.device)
-        coefficients = torch.cat([self.transition_matrix - eye, self.input_matrix[:, :, :-1]], -1)
+        lags = [self.lag_matrix] if self.order > 1 else []
+        coefficients = torch.cat([self.transition_matrix - eye, *lags, self.input_matrix[:, :, :-1]], -1)
         return linear_gaussian_log_prior(coefficients, self.covariance, self.prior_precision, self.prior_scale).sum()
 
     def num_free_parameters(self) -> int:
-        """A_k, B_k (with offset) and the symmetric Sigma_k of every phase."""
+        """A_k, C_k, B_k (with offset) and the symmetric Sigma_k of every phase."""
         m, d = self.state_dim, self.wrench_dim + 1
-        return self.num_phases * (m * m + m * d + m * (m + 1) // 2)
+        return self.num_phases * (self.order * m * m + m * d + m * (m + 1) // 2)

@@ -47,6 +47,8 @@ class PreparedData:
         wrench: ``(N, T, w)`` w_t.
         increment: ``(N, T, m)`` s_{t+1} - s_t.
         features: ``(N, T, D)`` transition features phi(z_t).
+        lags: ``(N, T, (p - 1) m)`` the increments before step t, s_t - s_{t-1} first, for
+            dynamics of order p (zero before a demonstration's first sample; width 0 for p = 1).
     """
 
     batch: DemoBatch
@@ -54,6 +56,7 @@ class PreparedData:
     wrench: Tensor
     increment: Tensor
     features: Tensor
+    lags: Tensor
     log_transition_cache: LogTransitionCache = field(default_factory=LogTransitionCache, repr=False, compare=False)
 
     @property
@@ -67,10 +70,15 @@ class PreparedData:
         return self.features[:, 1:].contiguous()
 
     @cached_property
+    def regressors(self) -> Tensor:
+        """``(N, T, p m)`` what the dynamics regress the increment on besides the wrench: ``[state, lags]``."""
+        return torch.cat([self.state, self.lags], -1) if self.lags.shape[-1] else self.state
+
+    @cached_property
     def step_means(self) -> Tensor:
-        """``(m + w + m,)`` means of ``state``, ``wrench`` and ``increment`` over the valid steps."""
+        """``(p m + w + m,)`` means of ``regressors``, ``wrench`` and ``increment`` over the valid steps."""
         mask = self.mask
-        return torch.cat([self.state[mask].mean(0), self.wrench[mask].mean(0), self.increment[mask].mean(0)])
+        return torch.cat([self.regressors[mask].mean(0), self.wrench[mask].mean(0), self.increment[mask].mean(0)])
 
 
 class InputDrivenARHMM(nn.Module):
@@ -87,7 +95,8 @@ class InputDrivenARHMM(nn.Module):
     the two sides of a symmetric chamfer one phase, ``ordered`` makes the phases
     run left to right, ``min_duration`` makes each of them last a minimum number of
     steps (:mod:`inference.duration`), ``sticking`` lets every phase begin with the
-    tool sticking and end with it at rest (:mod:`phasemodels.sticking`).
+    tool sticking and end with it at rest (:mod:`phasemodels.sticking`),
+    ``dynamics_order`` 2 lets each step depend on the one before (:mod:`phasemodels.dynamics`).
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
@@ -114,6 +123,8 @@ class InputDrivenARHMM(nn.Module):
         sticking: every phase may begin with the tool sticking (at rest, with a wrench
             class of its own) and end with it resting (at rest, with the moving wrench);
             one rest covariance for all phases. Posteriors, paths and samples stay in phases.
+        dynamics_order: p, the samples each step of the dynamics depends on: 1 (the
+            paper's s_{t+1} | s_t) or more (also the p - 1 increments before, an AR(p) model).
         init: k-means features for the first M-step: ``"motion"`` (state increments and
             wrench, standardised), ``"contact"`` (contact coordinates of the wrench, see
             :mod:`phasemodels.wrench_observation`), or ``"auto"`` (contact when the
@@ -135,6 +146,7 @@ class InputDrivenARHMM(nn.Module):
         ordered: bool = False,
         min_duration: int = 1,
         sticking: bool = False,
+        dynamics_order: int = 1,
         init: str = "auto",
         dtype: torch.dtype = torch.float64,
     ):
@@ -158,6 +170,9 @@ class InputDrivenARHMM(nn.Module):
         if sticking and self.min_duration > 1:
             raise ValueError("sticking and min_duration > 1 cannot be combined")
         self.sticking = sticking
+        if isinstance(dynamics_order, bool) or int(dynamics_order) != dynamics_order or dynamics_order < 1:
+            raise ValueError(f"dynamics_order must be a positive integer, got {dynamics_order!r}")
+        self.dynamics_order = int(dynamics_order)
         self.sticking_state: StickingSubstate | None = None
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
@@ -204,7 +219,8 @@ class InputDrivenARHMM(nn.Module):
         if feature_dim is None:
             probe = self.features(torch.zeros(1, 2, m, dtype=self.dtype), torch.zeros(1, 2, w, dtype=self.dtype), torch.zeros(1, m, dtype=self.dtype))
             feature_dim = probe.shape[-1]
-        self.emissions = nn.ModuleList([LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype)])
+        dynamics = LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype, self.dynamics_order)
+        self.emissions = nn.ModuleList([dynamics])
         if self.wrench_observation:
             self.emissions.append(
                 WrenchObservation(self._num_classes, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std)
@@ -245,14 +261,16 @@ class InputDrivenARHMM(nn.Module):
     def _step_tensors(self, batch, state: Tensor, wrench: Tensor, goal: Tensor) -> PreparedData:
         """Per-step tensors of samples ``state (N, L, m)``, ``wrench (N, L, w)``, mirrored if asked."""
         current, following, force = state[:, :-1], state[:, 1:], wrench[:, :-1]
-        if self.mirror is not None:
+        lags = _lagged_increments(state, self.dynamics_order - 1)
+        if self.mirror is not None:  # step t's reflection, from s_t, applies to all its vectors
             signs = mirror_signs(current, goal, self.mirror_axis)
             offset = goal[:, None, :]
             following = offset + reflect(following - offset, signs, self.state_flips)
             current = offset + reflect(current - offset, signs, self.state_flips)
             force = reflect(force, signs, self.wrench_flips)
+            lags = reflect(lags.unflatten(-1, (-1, state.shape[-1])), signs[..., None], self.state_flips).flatten(-2)
         features = self.features(current, force, goal)
-        return PreparedData(batch, current, force, following - current, features)
+        return PreparedData(batch, current, force, following - current, features, lags)
 
     def initialize(self, data: PreparedData, generator: torch.Generator) -> None:
         """Scale the priors to the data, then an M-step from k-means labels of velocity and wrench.
@@ -381,21 +399,28 @@ class InputDrivenARHMM(nn.Module):
         early = [self._state_terms(c.log_likelihood(steps))[0, 0] for c in self.emissions if c.observed_early]
         return sum(early) if early else steps.state.new_zeros(self.num_hmm_states)
 
-    def online_log_likelihood(self, previous: tuple, observation: tuple) -> Tensor:
-        """``(S,)`` log density of what the step from ``previous`` reveals with ``observation``."""
-        steps = self._online_steps(previous, observation)
+    @property
+    def online_history(self) -> int:
+        """Samples before the newest that a step's density depends on: the dynamics order."""
+        return self.dynamics_order
+
+    def online_log_likelihood(self, previous: tuple, observation: tuple, earlier: Sequence[tuple] = ()) -> Tensor:
+        """``(S,)`` log density of what the step from ``previous`` reveals with ``observation``
+        (``earlier``: the :attr:`online_history` - 1 samples before ``previous``, oldest first)."""
+        steps = self._online_steps(*earlier, previous, observation)
         dynamics = self.dynamics.log_likelihood(steps)
         late = self.sticking_state.joint_log_likelihood(dynamics, steps) if self.sticking else dynamics
         others = [self._state_terms(c.log_likelihood(steps)) for c in self.emissions[1:] if not c.observed_early]
-        return sum(others, late)[0, 0]
+        return sum(others, late)[0, -1]  # the last step; the others only carry its history
 
     def _state_terms(self, log_likelihood: Tensor) -> Tensor:
         """A non-dynamics emission term over the HMM states."""
         return self.sticking_state.state_terms(log_likelihood) if self.sticking else log_likelihood
 
-    def _online_steps(self, previous: tuple, observation: tuple) -> PreparedData:
-        state = torch.stack([self._as_tensor(previous[0]), self._as_tensor(observation[0])])[None]
-        wrench = torch.stack([self._as_tensor(previous[1]), self._as_tensor(observation[1])])[None]
+    def _online_steps(self, *samples: tuple) -> PreparedData:
+        """The steps between consecutive live ``(state, wrench)`` samples, as one chain."""
+        state = torch.stack([self._as_tensor(sample[0]) for sample in samples])[None]
+        wrench = torch.stack([self._as_tensor(sample[1]) for sample in samples])[None]
         return self._step_tensors(None, state, wrench, self.goal[None])
 
     def _as_tensor(self, value) -> Tensor:
@@ -415,6 +440,8 @@ class InputDrivenARHMM(nn.Module):
             raise NotImplementedError("the Pyro model has no minimum phase duration; fit with min_duration=1")
         if self.sticking:
             raise NotImplementedError("the Pyro model has no sticking sub-states; fit with sticking=False")
+        if self.dynamics_order > 1:
+            raise NotImplementedError("the Pyro model has first-order dynamics only; fit with dynamics_order=1")
         return ARHMMPyroModel(self, self.prepare(data), bayesian=bayesian, priors=priors)
 
     def load_pyro_params(self, state: dict) -> None:
@@ -450,6 +477,7 @@ class InputDrivenARHMM(nn.Module):
         The wrench is exogenous: ``wrench[n]`` is ``(L_n, w)``. The phase of step t is
         drawn from the transition given phi(z_t), then s_{t+1} from phase dynamics (with
         ``sticking``, from the rest dynamics at the steps whose drawn sub-state sticks or rests).
+        With ``dynamics_order`` p the tool is at rest before the first sample.
         ``initial_state`` is ``(m,)`` or ``(N, m)``; ``goal`` is needed by state features
         (default: the model's ``goal``). The ``phase`` of the last sample repeats the
         last step's.
@@ -468,11 +496,12 @@ class InputDrivenARHMM(nn.Module):
         substate = torch.zeros(num, dtype=torch.long)  # with sticking: moving, sticking or resting
         scale_tril = self.dynamics.scale_tril
         rows = torch.arange(num)
-        eye = torch.eye(m, dtype=self.dtype)
         for t in range(longest - 1):
-            current = state[:, t : t + 1].expand(-1, 2, -1)  # the next sample is not drawn yet
-            steps = self._step_tensors(None, current, forces[:, t : t + 1].expand(-1, 2, -1), goal_t)
-            phi = steps.features[:, 0]
+            # The samples step t depends on (the first repeated before the start), and a copy of
+            # sample t in place of the next one, which is not drawn yet.
+            window = torch.arange(t - self.dynamics_order + 1, t + 2).clamp(0, t)
+            steps = self._step_tensors(None, state[:, window], forces[:, window], goal_t)
+            phi = steps.features[:, -1]
             if t == 0:
                 logits = self.transitions.log_initial(phi)
             else:
@@ -482,9 +511,7 @@ class InputDrivenARHMM(nn.Module):
             stays = (t > 0) & (phases[:, t] == phases[:, t - 1])
             run = torch.where(stays, run + 1, torch.ones_like(run))
             k = phases[:, t]
-            inputs = torch.cat([steps.wrench[:, 0], torch.ones(num, 1, dtype=self.dtype)], -1)
-            increment = torch.einsum("nij,nj->ni", self.dynamics.transition_matrix[k] - eye, steps.state[:, 0])
-            increment = increment + torch.einsum("nij,nj->ni", self.dynamics.input_matrix[k], inputs)
+            increment = self.dynamics.mean_increment(steps)[rows, -1, k]
             noise = torch.randn(num, m, 1, generator=generator, dtype=self.dtype)
             increment = increment + (scale_tril[k] @ noise).squeeze(-1)
             if self.sticking:  # the sub-state: E on entering a phase, Q while it stays
@@ -518,11 +545,21 @@ class InputDrivenARHMM(nn.Module):
     def extra_repr(self) -> str:
         duration = f", min_duration={self.min_duration}" if self.min_duration > 1 else ""
         sticking = ", sticking=True" if self.sticking else ""
-        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}{sticking}"
+        order = f", dynamics_order={self.dynamics_order}" if self.dynamics_order > 1 else ""
+        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}{sticking}{order}"
 
     def _require_built(self) -> None:
         if not self.is_built:
             raise RuntimeError("the model has no parameters yet: fit it, load it, or call build() first")
+
+
+def _lagged_increments(state: Tensor, count: int) -> Tensor:
+    """``(N, L - 1, count m)``: for step t of ``state (N, L, m)`` the increments s_{t-j+1} - s_{t-j},
+    j = 1..count, zero before the first sample (the tool taken at rest)."""
+    increments = state[:, 1:] - state[:, :-1]
+    num_steps = increments.shape[1]
+    padded = torch.cat([increments.new_zeros(increments.shape[0], count, increments.shape[2]), increments], 1)
+    return torch.cat([padded[:, count - j : count - j + num_steps] for j in range(1, count + 1)], -1) if count else increments[..., :0]
 
 
 def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.dtype, allowed: Tensor) -> Posterior:

@@ -57,8 +57,9 @@ STRUCTURE_OPTIONS = {
     "ordered": (bool,),
     "min_duration": (int,),
     "sticking": (bool,),
+    "dynamics_order": (int,),
 }
-OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "min_duration": 1, "sticking": False}
+OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "min_duration": 1, "sticking": False, "dynamics_order": 1}
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "fit_summary", "load_model", "save_model"]
 
@@ -89,7 +90,7 @@ class ModelHeader:
         state_names, wrench_names, feature_names: the layout the model was fitted on.
         hyperparameters: ``l2``, ``ridge``, ``covariance_floor``.
         options: the structural constructor options (``wrench_observation``, ``wrench_min_std``,
-            ``mirror``, ``ordered``, ``min_duration``, ``sticking``).
+            ``mirror``, ``ordered``, ``min_duration``, ``sticking``, ``dynamics_order``).
         dtype: ``"float64"`` or ``"float32"``.
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).

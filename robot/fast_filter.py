@@ -5,7 +5,8 @@ tensor operations (building the step tensors three times per update, the mirror,
 the wrench term, the dynamics, the softmax). This class computes the same
 recursion with the same formulas on numpy arrays copied from the model once:
 
-* dynamics ``log N(s_{t+1} - s_t; (A_k - I) s_t + B_k [w_t, 1], Sigma_k)``,
+* dynamics ``log N(s_{t+1} - s_t; (A_k - I) s_t + C_k l_t + B_k [w_t, 1], Sigma_k)``, with the
+  earlier increments ``l_t`` of dynamics of order above 1,
 * the optional wrench term ``log N(c(w_t); mu_k, Lambda_k) + log |dc/dw|``,
 * input-driven softmax transitions (with the ``ordered`` mask),
 * the optional mirror of every step about the goal,
@@ -91,6 +92,8 @@ class FastPhaseFilter:
         eye = np.eye(dynamics.state_dim)
         self._drift = _numpy(dynamics.transition_matrix) - eye  # (K, m, m)
         self._input = _numpy(dynamics.input_matrix)  # (K, m, w + 1)
+        self._lag = _numpy(dynamics.lag_matrix) if dynamics.order > 1 else None  # (K, m, (p - 1) m)
+        self._order = dynamics.order
         scale = _numpy(dynamics.scale_tril)
         self._whiten = np.linalg.inv(scale)
         self._dynamics_constant = -np.log(np.diagonal(scale, axis1=1, axis2=2)).sum(-1) - 0.5 * dynamics.state_dim * math.log(2 * math.pi)
@@ -129,6 +132,7 @@ class FastPhaseFilter:
     def reset(self) -> None:
         """Forget all samples; the next update is the first of a new run."""
         self._previous = None
+        self._states: list[np.ndarray] = []  # the last p states, the previous one last
         self._log_predicted: np.ndarray | None = None
         self._log_filtered: np.ndarray | None = None
         self.log_likelihood = 0.0
@@ -143,7 +147,7 @@ class FastPhaseFilter:
             log_predicted = self._joint_initial(_log_softmax(self._initial_weights @ phi))
         else:
             previous_state, previous_wrench = self._previous
-            late = self._joint_dynamics(*self._step(previous_state, previous_wrench, state))
+            late = self._joint_dynamics(*self._step(previous_state, previous_wrench, state), self._lags())
             joint = self._log_predicted + late
             evidence = _logsumexp(joint, 0)
             self._log_filtered = joint - evidence
@@ -156,6 +160,7 @@ class FastPhaseFilter:
         self._log_predicted = joint - evidence
         self.log_likelihood += float(evidence)
         self._previous = (state, wrench)
+        self._states = (self._states or [state] * self._order)[1:] + [state]
         self.num_updates += 1
         return self.predicted
 
@@ -187,8 +192,8 @@ class FastPhaseFilter:
         size = self._sticking.per_phase * self.num_states
         return (log_transition[:, None, :, None] + self._sticking.substates).reshape(size, size)
 
-    def _joint_dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray) -> np.ndarray:
-        moving = self._dynamics(current, force, increment)
+    def _joint_dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray, lags) -> np.ndarray:
+        moving = self._dynamics(current, force, increment, lags)
         if self._sticking is None:
             return moving
         sticking = self._sticking
@@ -212,13 +217,28 @@ class FastPhaseFilter:
         mirrored_following = self.goal + (following - self.goal) * state_factor
         return mirrored_current, force * np.where(wrench_flips, sign, 1.0), mirrored_following - mirrored_current
 
+    def _lags(self) -> np.ndarray | None:
+        """The increments before the step from the previous state, the latest first, mirrored with
+        that step (the first state repeated before a run's start), or None for first-order dynamics."""
+        if self._lag is None:
+            return None
+        states = self._states
+        lags = np.concatenate([states[-j] - states[-j - 1] for j in range(1, self._order)])
+        if self._mirror is None:
+            return lags
+        axis, state_flips, _ = self._mirror
+        sign = 1.0 if self.goal[axis] - states[-1][axis] >= 0 else -1.0
+        return lags * np.tile(np.where(state_flips, sign, 1.0), self._order - 1)
+
     def _phi(self, state: np.ndarray, force: np.ndarray) -> np.ndarray:
         parts = {"force": [force], "state": [state - self.goal], "force+state": [force, state - self.goal], "none": []}
         return np.concatenate(parts[self.features] + [np.ones(1)])
 
-    def _dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray) -> np.ndarray:
+    def _dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray, lags) -> np.ndarray:
         inputs = np.concatenate([force, np.ones(1)])
         residual = increment - self._drift @ current - self._input @ inputs  # (K, m)
+        if lags is not None:
+            residual = residual - self._lag @ lags
         whitened = (self._whiten @ residual[:, :, None])[:, :, 0]
         return -0.5 * np.sum(whitened * whitened, -1) + self._dynamics_constant
 

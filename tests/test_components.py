@@ -19,6 +19,8 @@ CONFIGS = {
     "ordered": dict(ordered=True),
     "mirror": dict(mirror="x"),
     "all": dict(wrench_observation=True, ordered=True, mirror="x"),
+    "order2": dict(dynamics_order=2),
+    "order3+mirror": dict(dynamics_order=3, mirror="x", wrench_observation=True),
 }
 
 
@@ -51,6 +53,9 @@ def reference_log_joint(model, demo, path):
             logits = np.where(allowed[path[t - 1]], trans.transition_weights.numpy()[path[t - 1]] @ phi, -np.inf)
             total += logits[phase] - np.logaddexp.reduce(logits)
         mean = dyn.transition_matrix[phase].numpy() @ s_now + dyn.input_matrix[phase].numpy() @ np.append(w, 1.0)
+        for j in range(1, dyn.order):  # the increment j steps back, zero before the first sample
+            earlier = state[t - j + 1] - state[t - j] if t >= j else np.zeros(3)
+            mean = mean + dyn.lag_matrix[phase, :, 3 * (j - 1) : 3 * j].numpy() @ (flip * earlier)
         total += multivariate_normal(mean, dyn.covariance[phase].numpy()).logpdf(s_next)
         if model.wrench_observation:
             observation = model.emissions[1]
@@ -63,7 +68,10 @@ def reference_log_joint(model, demo, path):
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_posteriors_match_enumeration_of_the_model_definition(name):
     model, demos = fitted_model(CONFIGS[name], num_phases=2)
-    demo = pm.Demonstration(demos[0].time[:7], demos[0].state[:7], demos[0].wrench[:7], name="short")
+    # Samples alternate sides of the goal (the last sample) in x, so a mirror flips some steps and not others.
+    state = demos[0].state[:7].copy()
+    state[:-1, 0] = state[-1, 0] + 2e-3 * (-1.0) ** np.arange(6)
+    demo = pm.Demonstration(demos[0].time[:7], state, demos[0].wrench[:7], name="short")
     posterior = inference.posterior(model, demo)
     paths = list(itertools.product(range(2), repeat=demo.num_samples - 1))
     scores = np.array([reference_log_joint(model, demo, p) for p in paths])
@@ -87,7 +95,7 @@ def test_contact_coordinates_log_jacobian_is_exact():
         assert abs(float(torch.linalg.slogdet(jacobian)[1]) - float(log_jacobian)) < 1e-10
 
 
-@pytest.mark.parametrize("name", ["wrench", "ordered", "all"])
+@pytest.mark.parametrize("name", ["wrench", "ordered", "all", "order3+mirror"])
 def test_m_step_maximises_the_expected_objective_with_components(name):
     from test_m_steps import complete_data_objective
 
@@ -98,7 +106,8 @@ def test_m_step_maximises_the_expected_objective_with_components(name):
     best = complete_data_objective(model, data, posterior)
     state = {key: value.clone() for key, value in model.state_dict().items()}
     generator = torch.Generator().manual_seed(1)
-    names = [key for key in state if key.endswith(("mean", "scale_tril", "input_matrix", "transition_weights"))]
+    names = [key for key in state if key.endswith(("mean", "scale_tril", "lag_matrix", "input_matrix", "transition_weights"))]
+    assert ("emissions.0.lag_matrix" in names) == (model.dynamics_order > 1)
     for key in names:
         for trial in range(4):
             perturbed = dict(state)

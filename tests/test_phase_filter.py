@@ -15,10 +15,18 @@ def truth_and_demos():
     return truth, sample_demonstrations(truth, 2, 801, seed=11)
 
 
-@pytest.mark.parametrize("features", ["force", "state", "force+state", "none"])
-def test_filter_equals_the_offline_forward_pass(truth_and_demos, features):
+# Third-order dynamics need the filter's history of samples, mirrored with each step.
+HISTORY = dict(dynamics_order=3, mirror="x", sticking=True)
+
+
+@pytest.mark.parametrize(
+    "features, options",
+    [("force", {}), ("state", {}), ("force+state", {}), ("none", {}), ("force", HISTORY)],
+    ids=["force", "state", "force+state", "none", "force-order3+mirror+sticking"],
+)
+def test_filter_equals_the_offline_forward_pass(truth_and_demos, features, options):
     _, demos = truth_and_demos
-    model = pm.InputDrivenARHMM(3, features)
+    model = pm.InputDrivenARHMM(3, features, **options)
     inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20, tol=1e-3)
     demo = demos[1]
     offline = inference.filtered(model, demo)

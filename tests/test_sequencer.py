@@ -78,8 +78,11 @@ def test_bad_phase_order_raises():
 
 
 @pytest.mark.parametrize(
-    "options", [OPTIONS, {}, dict(OPTIONS, sticking=True), dict(sticking=True)],
-    ids=["wrench+mirror+ordered", "paper", "wrench+mirror+ordered+sticking", "sticking"],
+    "options",
+    [OPTIONS, {}, dict(OPTIONS, sticking=True), dict(sticking=True), dict(OPTIONS, sticking=True, dynamics_order=2),
+     dict(dynamics_order=3)],
+    ids=["wrench+mirror+ordered", "paper", "wrench+mirror+ordered+sticking", "sticking",
+         "wrench+mirror+ordered+sticking+order2", "order3"],
 )
 def test_fast_filter_equals_the_torch_filter(valley_model, options):
     demos, model, _ = valley_model
