@@ -93,12 +93,20 @@ def _positive(text: str) -> int:
 
 
 def _non_negative(text: str) -> float:
+    return _finite_number(text, "non-negative", lambda value: value >= 0.0)
+
+
+def _positive_float(text: str) -> float:
+    return _finite_number(text, "positive", lambda value: value > 0.0)
+
+
+def _finite_number(text: str, kind: str, accept) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}") from None
-    if not 0.0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a {kind} number, got {text!r}") from None
+    if not (value < float("inf") and accept(value)):
+        raise argparse.ArgumentTypeError(f"expected a {kind} number, got {text!r}")
     return value
 
 
@@ -188,6 +196,9 @@ def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dynamics-order", type=_positive, default=1, metavar="P",
                         help="each step of a phase's dynamics depends on the P samples before it "
                              "(2: also on the velocity it carries; default 1, the paper's)")
+    parser.add_argument("--ridge", type=_positive_float, default=1e-2,
+                        help="prior on the dynamics' standardised coefficients, in observations "
+                             "(1: a unit-information prior, which two demonstrations need to generalise; default 0.01)")
 
 
 def _model_options(args: argparse.Namespace) -> dict:
@@ -198,7 +209,7 @@ def _model_options(args: argparse.Namespace) -> dict:
         raise UsageError("--sticking and --min-duration above 1 cannot be combined")
     return {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
             "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
-            "sticking": args.sticking, "dynamics_order": args.dynamics_order}
+            "sticking": args.sticking, "dynamics_order": args.dynamics_order, "ridge": args.ridge}
 
 
 def run_fit(args: argparse.Namespace) -> int:

@@ -557,9 +557,10 @@ def _lagged_increments(state: Tensor, count: int) -> Tensor:
     """``(N, L - 1, count m)``: for step t of ``state (N, L, m)`` the increments s_{t-j+1} - s_{t-j},
     j = 1..count, zero before the first sample (the tool taken at rest)."""
     increments = state[:, 1:] - state[:, :-1]
-    num_steps = increments.shape[1]
-    padded = torch.cat([increments.new_zeros(increments.shape[0], count, increments.shape[2]), increments], 1)
-    return torch.cat([padded[:, count - j : count - j + num_steps] for j in range(1, count + 1)], -1) if count else increments[..., :0]
+    num, num_steps, dim = increments.shape
+    padded = torch.cat([increments.new_zeros(num, count, dim), increments], 1)  # padded[count + t] = increment t
+    lagged = [padded[:, count - j : count - j + num_steps] for j in range(1, count + 1)]
+    return torch.cat(lagged, -1) if lagged else increments.new_zeros(num, num_steps, 0)
 
 
 def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.dtype, allowed: Tensor) -> Posterior:

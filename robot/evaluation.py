@@ -19,7 +19,14 @@ from phasemodels.selection import select_phases
 from .sim import simulate_demonstrations
 from .sim.scenes import make_scene
 
-IDENTIFIABLE = {"wrench_observation": True, "wrench_min_std": 0.2, "ordered": True, "sticking": True}
+IDENTIFIABLE = {
+    "wrench_observation": True,
+    "wrench_min_std": 0.2,
+    "ordered": True,
+    "sticking": True,
+    "dynamics_order": 2,
+    "ridge": 1.0,
+}
 """Model options that make the phases of the simulated tasks identifiable (``mirror`` added per task).
 
 ``wrench_min_std`` 0.2: the simulated demonstrator's pressing force varies by about
@@ -27,6 +34,14 @@ IDENTIFIABLE = {"wrench_observation": True, "wrench_min_std": 0.2, "ordered": Tr
 training demonstrations do not show within a phase. ``sticking``: the simulated
 hand pulls the tool along minimum-jerk segments that start and end at rest, so
 each contact phase begins with a stick (:mod:`phasemodels.sticking`).
+``dynamics_order`` 2: the hand is a spring-damper, so the tool carries its velocity
+from step to step; first-order dynamics split a slide with a bell-shaped velocity
+into an accelerating and a decelerating phase. ``ridge`` 1: a unit-information prior
+on the dynamics' coefficients (each standardised regressor's prior is worth one
+observation, the prior BIC's approximation of the evidence assumes). With the
+default 0.01, two demonstrations leave the position-dependent terms free along the
+directions they do not span, and the fitted dynamics extrapolate to unseen start
+positions thousands of nats per step off.
 """
 
 

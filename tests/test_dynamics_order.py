@@ -87,13 +87,16 @@ def test_model_file_round_trip_flag_and_refusals(tmp_path):
     pm.save_demonstrations(demos, tmp_path / "demos")
     files = sorted(str(p) for p in (tmp_path / "demos").iterdir())
     out = tmp_path / "fitted.safetensors"
-    done = phasemodels("fit", *files, "--phases", "2", "--dynamics-order", "2", "--restarts", "1", "--max-iter", "5",
-                       "--no-primitives", "--out", str(out), cwd=tmp_path)
+    done = phasemodels("fit", *files, "--phases", "2", "--dynamics-order", "2", "--ridge", "1", "--restarts", "1",
+                       "--max-iter", "5", "--no-primitives", "--out", str(out), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    assert load_model(out)[1].options["dynamics_order"] == 2
-    for bad in (["--dynamics-order", "0"], ["--dynamics-order", "2", "--method", "svi"]):
+    header = load_model(out)[1]
+    assert header.options["dynamics_order"] == 2 and header.hyperparameters["ridge"] == 1.0
+    bad_flags = {"order": ["--dynamics-order", "0"], "first-order": ["--dynamics-order", "2", "--method", "svi"],
+                 "positive number": ["--ridge", "0"]}
+    for message, bad in bad_flags.items():
         refused = phasemodels("fit", *files, "--phases", "2", *bad, "--out", str(tmp_path / "no.safetensors"), cwd=tmp_path)
-        assert refused.returncode == 2 and "order" in refused.stderr and not (tmp_path / "no.safetensors").exists()
+        assert refused.returncode == 2 and message in refused.stderr and not (tmp_path / "no.safetensors").exists()
     with pytest.raises(NotImplementedError, match="first-order"):
         model.pyro_model(demos)
     for value in (0, 1.5, True):
