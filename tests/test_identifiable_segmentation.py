@@ -7,11 +7,16 @@ tremor). The thresholds are the ones the project promises: 95 % smoothed and
 the two plates of the valley as one phase, in every seed. The corner needs the
 wrench observation's spread (``wrench_min_std``): a test demonstration that presses
 harder than both training ones is otherwise pushed out of the corner phase.
+
+BIC must choose the true number of phases from one and from two demonstrations.
+Over seeds 0-14 it does in 84 of 90 cases (the closing measurements of the
+identifiable options); the test runs seed 0 of every task, which guards the
+choice without the hour the full table takes.
 """
 
 import pytest
 
-from robot.evaluation import evaluate_task, identifiable_options
+from robot.evaluation import bic_choice, evaluate_task, identifiable_options, task_phases
 
 pytestmark = pytest.mark.slow
 
@@ -27,3 +32,9 @@ def test_segmentation_of_unseen_demonstrations(task):
         assert scores["median_delay"] <= 0.05, (seed, scores)
         if task == "valley":
             assert scores["plates_one_phase"] == 1.0, (seed, scores)
+
+
+@pytest.mark.parametrize("num_demos", [1, 2])
+@pytest.mark.parametrize("task", ["valley", "corner", "hose"])
+def test_bic_chooses_the_true_number_of_phases(task, num_demos):
+    assert bic_choice(task, 0, num_demos, identifiable_options(task)) == task_phases(task)
