@@ -58,7 +58,7 @@ def linear_gaussian_log_density(
 
 
 class LinearGaussianDynamics(nn.Module):
-    """Per-phase AR dynamics with their weighted closed-form MAP M-step.
+    """Per-phase AR(``order``) dynamics with their weighted closed-form MAP M-step.
 
     The prior (see :mod:`inference.regression`) is scaled by the data so that a fit
     in metres and one in millimetres agree: the ridge precision of each regressor
