@@ -31,7 +31,6 @@ def linear_gaussian_log_density(
     wrench: Tensor,
     increment: Tensor,
     lag_matrix: Tensor | None = None,
-    lags: Tensor | None = None,
 ) -> Tensor:
     """``(N, T, K)`` log N(s_{t+1}; A_k s_t + C_k l_t + B_k [w_t, 1], Sigma_k) for every step and phase.
 
@@ -39,22 +38,28 @@ def linear_gaussian_log_density(
         transition_matrix: ``(K, m, m)`` A_k.
         input_matrix: ``(K, m, w + 1)`` B_k (its last column is the offset).
         scale_tril: ``(K, m, m)`` Cholesky factors of Sigma_k.
-        state: ``(N, T, m)`` s_t; wrench: ``(N, T, w)`` w_t; increment: ``(N, T, m)`` s_{t+1} - s_t.
-        lag_matrix: ``(K, m, l)`` C_k, with ``lags (N, T, l)`` l_t, the earlier increments
-            (both or neither).
+        state: ``(N, T, m)`` s_t, or with ``lag_matrix`` ``(N, T, m + l)`` [s_t, l_t] (the
+            earlier increments l_t after the state); wrench: ``(N, T, w)`` w_t;
+            increment: ``(N, T, m)`` s_{t+1} - s_t.
+        lag_matrix: ``(K, m, l)`` C_k.
     """
-    num_phases, dim = transition_matrix.shape[0], state.shape[-1]
+    num_phases, dim = transition_matrix.shape[:2]
     # The whitened residual L_k^{-1} (Delta s - (A_k - I) s - C_k l - B_k a) is linear in the
     # stacked columns z = [s, l, w, 1, Delta s]. Predicting the increment, not s_{t+1}, keeps
     # large absolute positions from costing precision.
     eye = torch.eye(dim, dtype=state.dtype, device=state.device)
-    regressors, regressor_map = state, eye - transition_matrix
-    if lag_matrix is not None:
-        regressors, regressor_map = torch.cat([state, lags], -1), torch.cat([regressor_map, -lag_matrix], -1)
+    regressor_map = eye - transition_matrix if lag_matrix is None else torch.cat([eye - transition_matrix, -lag_matrix], -1)
     residual_map = torch.cat([regressor_map, -input_matrix, eye.expand(num_phases, dim, dim)], -1)
     whitening = torch.linalg.solve_triangular(scale_tril, residual_map, upper=False)  # (K, m, q)
     constant = -torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1) - 0.5 * dim * math.log(2 * math.pi)
-    return whitened_residual_log_density(regressors, wrench, increment, whitening, constant)
+    return whitened_residual_log_density(state, wrench, increment, whitening, constant)
+
+
+def increment_floor(increments: Tensor, covariance_floor: float) -> Tensor:
+    """``(m, m)`` inverse-Wishart scale of an increment covariance: ``covariance_floor`` times the
+    mean variance of ``increments (n, m)``, times the identity."""
+    scale = covariance_floor * increments.var(0).mean().clamp_min(torch.finfo(increments.dtype).tiny)
+    return scale * torch.eye(increments.shape[-1], dtype=increments.dtype, device=increments.device)
 
 
 class LinearGaussianDynamics(nn.Module):
@@ -104,14 +109,13 @@ class LinearGaussianDynamics(nn.Module):
         variance = regressors.var(0)
         # A regressor that never varies still gets a proper (if weak) prior.
         self.prior_precision = self.ridge * variance.clamp_min(torch.finfo(variance.dtype).eps * variance.max() + tiny)
-        scale = self.covariance_floor * increments.var(0).mean().clamp_min(tiny)
-        self.prior_scale = scale * torch.eye(self.state_dim, dtype=regressors.dtype, device=regressors.device)
+        self.prior_scale = increment_floor(increments, self.covariance_floor)
 
     def log_likelihood(self, data) -> Tensor:
         """``(N, T, K)`` log density of every step under every phase."""
-        lags = (self.lag_matrix, data.lags) if self.order > 1 else (None, None)
         return linear_gaussian_log_density(
-            self.transition_matrix, self.input_matrix, self.scale_tril, data.state, data.wrench, data.increment, *lags
+            self.transition_matrix, self.input_matrix, self.scale_tril, data.regressors, data.wrench, data.increment,
+            self.lag_matrix if self.order > 1 else None,
         )
 
     def mean_increment(self, data) -> Tensor:

@@ -54,6 +54,7 @@ from torch import Tensor, nn
 from inference import kmeans, linear_gaussian_log_prior
 
 from .demonstration import FORCE_NAMES, POSITION_NAMES, ROTATION_NAMES, TORQUE_NAMES
+from .dynamics import increment_floor
 
 MOVING, STICKING, RESTING = 0, 1, 2  # the sub-states of a phase
 SUBSTATES = 3
@@ -100,10 +101,8 @@ class StickingSubstate(nn.Module):
         return torch.cat([self.log_entry, self.log_entry.new_full((1,), -math.inf)])
 
     def set_prior(self, data) -> None:
-        """The covariance floor: ``covariance_floor`` times the increments' variance (as the dynamics')."""
-        increments = data.increment[data.mask]
-        scale = self.covariance_floor * increments.var(0).mean().clamp_min(torch.finfo(increments.dtype).tiny)
-        self.prior_scale = scale * torch.eye(self.state_dim, dtype=increments.dtype, device=increments.device)
+        """The covariance floor of the dynamics (:func:`~phasemodels.dynamics.increment_floor`)."""
+        self.prior_scale = increment_floor(data.increment[data.mask], self.covariance_floor)
 
     def set_bound(self, data, resting: Tensor) -> None:
         """B, the largest Sigma_rest (``bound_tril`` is its Cholesky factor): the second moment of

@@ -210,12 +210,16 @@ class FastPhaseFilter:
         """The step ``current -> following`` driven by ``force``, mirrored like the model does."""
         if self._mirror is None:
             return current, force, following - current
-        axis, state_flips, wrench_flips = self._mirror
-        sign = 1.0 if self.goal[axis] - current[axis] >= 0 else -1.0
-        state_factor = np.where(state_flips, sign, 1.0)
+        state_factor, wrench_factor = self._reflection(current)
         mirrored_current = self.goal + (current - self.goal) * state_factor
         mirrored_following = self.goal + (following - self.goal) * state_factor
-        return mirrored_current, force * np.where(wrench_flips, sign, 1.0), mirrored_following - mirrored_current
+        return mirrored_current, force * wrench_factor, mirrored_following - mirrored_current
+
+    def _reflection(self, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mirror's per-component signs of state and wrench vectors for the step from ``current``."""
+        axis, state_flips, wrench_flips = self._mirror
+        sign = 1.0 if self.goal[axis] - current[axis] >= 0 else -1.0
+        return np.where(state_flips, sign, 1.0), np.where(wrench_flips, sign, 1.0)
 
     def _lags(self) -> np.ndarray | None:
         """The increments before the step from the previous state, the latest first, mirrored with
@@ -226,9 +230,7 @@ class FastPhaseFilter:
         lags = np.concatenate([states[-j] - states[-j - 1] for j in range(1, self._order)])
         if self._mirror is None:
             return lags
-        axis, state_flips, _ = self._mirror
-        sign = 1.0 if self.goal[axis] - states[-1][axis] >= 0 else -1.0
-        return lags * np.tile(np.where(state_flips, sign, 1.0), self._order - 1)
+        return lags * np.tile(self._reflection(states[-1])[0], self._order - 1)
 
     def _phi(self, state: np.ndarray, force: np.ndarray) -> np.ndarray:
         parts = {"force": [force], "state": [state - self.goal], "force+state": [force, state - self.goal], "none": []}
