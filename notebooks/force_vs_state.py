@@ -26,8 +26,14 @@
 # * the median delay from a true phase change until the filter names the new phase,
 # * the reproduction success rate of the learned primitives in the simulator.
 #
+# Three models: the paper's; the identifiable one (`robot.evaluation.identifiable_options`),
+# whose wrench observation term tells the phase from what the tool feels whatever
+# drives the transitions; and that model without its wrench term, where the wrench
+# reaches the phase only through the transitions (and the dynamics' input) of a model
+# whose phases are otherwise identifiable: the comparison the paper's claim is about.
+#
 # See `robot.ablation` (also `phasemodels ablate`). Small sizes by default; set
-# `PHASEMODELS_FULL=1` for 10 seeds, both models and reproductions.
+# `PHASEMODELS_FULL=1` for 10 seeds, the three models and reproductions.
 
 # %%
 import os
@@ -40,14 +46,14 @@ from matplotlib_inline.backend_inline import set_matplotlib_formats
 
 import inference
 from phasemodels import InputDrivenARHMM
-from robot.ablation import FEATURES, METRICS, plot_ablation, run_ablation, summarise
+from robot.ablation import FEATURES, METRICS, MODELS, margins, plot_ablation, run_ablation, summarise
 from robot.ablation import ablation_demonstrations
 
 set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
 PHASE_COLOURS = ("tab:gray", "tab:blue", "tab:orange", "tab:green")  # shading of the true phases
 SIZES = (
-    dict(seeds=10, models=("paper", "identifiable"), num_test=4, reproduction_runs=2, restarts=3, speed=1.0)
+    dict(seeds=10, models=MODELS, num_test=4, reproduction_runs=2, restarts=3, speed=1.0)
     if FULL
     else dict(seeds=1, models=("paper",), num_test=1, reproduction_runs=0, restarts=1, speed=2.0)
 )
@@ -65,6 +71,14 @@ frame = run_ablation(
 )
 table = summarise(frame)
 table[["task", "model", "features", "seeds"] + [f"{m}_{s}" for m in METRICS for s in ("mean", "std")]].round(3)
+
+# %% [markdown]
+# ## The margin of force over state, paired by seed
+#
+# `p_value` is the two-sided Wilcoxon signed-rank test of a zero median margin.
+
+# %%
+margins(frame).round(4)
 
 # %%
 figure = plot_ablation(frame)

@@ -14,9 +14,14 @@ and scores it on the test demonstrations against the simulator's ground truth:
   starts that succeed (impedance primitives learned from the training
   demonstrations, run by the online sequencer); NaN when not asked for.
 
-``model="paper"`` is the paper's model; ``model="identifiable"`` adds the wrench
-observation term and ordered phases (and the valley's mirror symmetry), which
-make the phases identifiable. :func:`run_ablation` runs the sweep over tasks,
+``model="paper"`` is the paper's model; ``model="identifiable"`` has the options
+of :func:`robot.evaluation.identifiable_options`, which make the phases
+identifiable; ``model="no-wrench-term"`` is that model without its wrench
+observation term. Only there does the comparison test what the paper claims: with
+the wrench term, what the tool feels tells the phase whatever drives the
+transitions, and under the paper's model the phases are not identifiable; without
+it, the wrench reaches the phase only through the transitions (and the dynamics'
+input), on a model whose phases are otherwise identifiable. :func:`run_ablation` runs the sweep over tasks,
 feature sets, models and seeds with :func:`inference.runner.run_jobs` (resumable,
 parallel), :func:`summarise` gives mean and std per feature set, and
 :func:`plot_ablation` draws it. ``phasemodels ablate`` is :func:`run_ablate`.
@@ -57,6 +62,8 @@ __all__ = [
     "ablation_demonstrations",
     "ablation_job",
     "add_ablate_arguments",
+    "margins",
+    "model_options",
     "plot_ablation",
     "run_ablate",
     "run_ablation",
@@ -64,7 +71,7 @@ __all__ = [
 ]
 
 FEATURES = ("force", "state", "force+state", "none")
-MODELS = ("paper", "identifiable")
+MODELS = ("paper", "identifiable", "no-wrench-term")
 TASKS = ("valley", "corner", "hose")
 METRICS = ("segmentation_accuracy", "filtered_accuracy", "detection_delay", "reproduction_success")
 METRIC_LABELS = {
@@ -100,7 +107,7 @@ def ablation_job(
         features: transition features of the model (``"force"``, ``"state"``, ...).
         seed: seeds the demonstrations (training: indices 0 and 1; test: 2 ..), EM's
             restarts, the reproduction starts and their sensor noise.
-        model: ``"paper"`` or ``"identifiable"`` (see the module docstring).
+        model: one of :data:`MODELS` (see the module docstring).
         num_test: unseen test demonstrations.
         reproduction_runs: simulated reproductions (0: skip, ``reproduction_success`` NaN).
         restarts: EM restarts.
@@ -119,8 +126,7 @@ def ablation_job(
     scene = make_scene(task)
     demos = ablation_demonstrations(task, seed, NUM_TRAINING + num_test, speed)
     train, test = list(demos[:NUM_TRAINING]), list(demos[NUM_TRAINING:])
-    options = identifiable_options(task) if model == "identifiable" else {}
-    fitted = InputDrivenARHMM(scene.num_phases, features, **options)
+    fitted = InputDrivenARHMM(scene.num_phases, features, **model_options(task, model))
     started = time.perf_counter()
     with warnings.catch_warnings():
         # A restart that stops at max_iter is recorded in `converged`, not raised.
@@ -143,6 +149,17 @@ def ablation_job(
         "reproduction_success": _reproduction_success(fitted, train, scene, seed, reproduction_runs),
         "fit_seconds": fit_seconds,
     }
+
+
+def model_options(task: str, model: str) -> dict:
+    """The :class:`~phasemodels.InputDrivenARHMM` options of one of :data:`MODELS` for ``task``."""
+    if model == "paper":
+        return {}
+    options = identifiable_options(task)
+    if model == "no-wrench-term":
+        for name in ("wrench_observation", "wrench_min_std"):
+            options.pop(name)
+    return options
 
 
 @functools.lru_cache(maxsize=4)
@@ -224,6 +241,40 @@ def summarise(frame: pd.DataFrame) -> pd.DataFrame:
     return table.reset_index(drop=True)
 
 
+def margins(frame: pd.DataFrame, first: str = "force", second: str = "state") -> pd.DataFrame:
+    """Paired margins of feature set ``first`` over ``second`` per task, model and metric.
+
+    Seeds are the pairs (one seed's two fits share their demonstrations). Columns
+    ``task, model, metric, seeds``; ``margin_mean`` and ``margin_std`` of
+    ``first - second``; ``first_better`` and ``second_better``, the seeds where each
+    is better (a shorter detection delay is better); ``p_value``, the two-sided
+    Wilcoxon signed-rank test of a zero median margin (seeds with no difference
+    left out; 1 when no seed differs). Metrics that are NaN throughout are left out.
+    """
+    from scipy.stats import wilcoxon
+
+    rows = []
+    for (task, model), group in frame.groupby(["task", "model"], sort=False):
+        pairs = group.pivot(index="seed", columns="features", values=list(METRICS))
+        for metric in METRICS:
+            if (metric, first) not in pairs or (metric, second) not in pairs:
+                continue
+            difference = (pairs[(metric, first)] - pairs[(metric, second)]).dropna().to_numpy()
+            if len(difference) == 0:
+                continue
+            better = -difference if metric == "detection_delay" else difference
+            differing = difference[difference != 0]
+            rows.append({
+                "task": task, "model": model, "metric": metric, "seeds": len(difference),
+                "margin_mean": float(difference.mean()),
+                "margin_std": float(difference.std(ddof=1)) if len(difference) > 1 else math.nan,
+                "first_better": int((better > 0).sum()), "second_better": int((better < 0).sum()),
+                "p_value": float(wilcoxon(differing).pvalue) if len(differing) else 1.0,
+            })
+    return pd.DataFrame(rows, columns=["task", "model", "metric", "seeds", "margin_mean", "margin_std",
+                                       "first_better", "second_better", "p_value"])
+
+
 def plot_ablation(frame: pd.DataFrame, path=None) -> Figure:
     """Bars of each metric's mean (± std over seeds, dots: single seeds) per feature set; a row per task.
 
@@ -267,7 +318,7 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", nargs="+", default=list(FEATURES), choices=FEATURES,
                         help="transition feature sets (default: all four)")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS,
-                        help="the paper's model and/or the identifiable variant (default: both)")
+                        help="the paper's model, the identifiable one, and the identifiable one without its wrench term (default: all)")
     parser.add_argument("--seeds", type=int, default=10, help="number of seeds, 0 .. N-1 (default: 10)")
     parser.add_argument("--test-demos", type=int, default=4, help="unseen test demonstrations per seed (default: 4)")
     parser.add_argument("--reproduction-runs", type=int, default=2,
@@ -281,7 +332,8 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_ablate(args: argparse.Namespace) -> int:
-    """Run the ablation; write ``OUT/ablation.csv``, ``OUT/summary.csv`` and ``OUT/ablation.png``.
+    """Run the ablation; write ``OUT/ablation.csv``, ``OUT/summary.csv``, ``OUT/margins.csv``
+    (force over state, :func:`margins`, when both ran) and ``OUT/ablation.png``.
 
     Resumable: finished jobs are kept in ``OUT/jobs`` and not rerun. Returns 0.
     """
@@ -305,4 +357,9 @@ def run_ablate(args: argparse.Namespace) -> int:
     plot_ablation(frame, out / "ablation.png")
     columns = ["task", "model", "features", "seeds"] + [f"{m}_mean" for m in METRICS]
     print(table[columns].to_string(index=False, float_format=lambda value: f"{value:.3f}"))
+    if {"force", "state"} <= set(args.features):
+        paired = margins(frame)
+        paired.to_csv(out / "margins.csv", index=False)
+        print("\nforce minus state, paired by seed (p: Wilcoxon signed-rank):")
+        print(paired.to_string(index=False, float_format=lambda value: f"{value:.4f}"))
     return 0

@@ -8,7 +8,8 @@ import math
 import pandas as pd
 import pytest
 
-from robot.ablation import METRICS, add_ablate_arguments, run_ablate, summarise
+from robot.ablation import METRICS, MODELS, add_ablate_arguments, margins, model_options, run_ablate, summarise
+from robot.evaluation import identifiable_options
 
 
 def _arguments(out) -> argparse.Namespace:
@@ -37,6 +38,10 @@ def test_tiny_ablation_writes_csv_and_resumes(tmp_path):
     summary = pd.read_csv(tmp_path / "summary.csv")
     assert list(summary["features"]) == ["force", "state"] and (summary["seeds"] == 2).all()
     assert (tmp_path / "ablation.png").stat().st_size > 0
+    paired = pd.read_csv(tmp_path / "margins.csv")
+    accuracy = paired.set_index("metric").loc["segmentation_accuracy"]
+    by_seed = frame.pivot(index="seed", columns="features", values="segmentation_accuracy")
+    assert accuracy["margin_mean"] == pytest.approx((by_seed["force"] - by_seed["state"]).mean())
 
     jobs = sorted((tmp_path / "jobs").glob("*.json"))
     assert len(jobs) == 4
@@ -58,6 +63,41 @@ def test_summarise_means_and_stds_per_feature_set():
     assert list(table["features"]) == ["force", "state"]  # the FEATURES order
     assert table["segmentation_accuracy_mean"].tolist() == pytest.approx([1.0, 0.7])
     assert table["segmentation_accuracy_std"].tolist() == pytest.approx([math.sqrt(0.5)] * 2)
+
+
+def test_margins_pair_the_seeds_and_test_the_median():
+    # Force beats state by 0.1 .. 0.5 in five seeds: under the null every sign pattern of
+    # the five ranks is equally likely, and all five positive (W+ = 15) has probability
+    # 1/32, so the two-sided exact p-value is 2/32. The reproduction metric is NaN
+    # throughout and left out; the delay is shorter with force, which counts as better.
+    rows = [
+        {"task": "valley", "model": "paper", "features": features, "seed": seed,
+         "segmentation_accuracy": 0.4 + (0.1 * (seed + 1) if features == "force" else 0.0),
+         "filtered_accuracy": 0.5, "detection_delay": 0.1 if features == "force" else 0.2,
+         "reproduction_success": math.nan}
+        for features in ("state", "force")
+        for seed in range(5)
+    ]
+    table = margins(pd.DataFrame(rows)).set_index("metric")
+    assert list(table.index) == ["segmentation_accuracy", "filtered_accuracy", "detection_delay"]
+    accuracy = table.loc["segmentation_accuracy"]
+    assert accuracy["seeds"] == 5 and accuracy["margin_mean"] == pytest.approx(0.3)
+    assert accuracy["margin_std"] == pytest.approx(math.sqrt(0.025))  # of 0.1 .. 0.5, ddof 1
+    assert (accuracy["first_better"], accuracy["second_better"]) == (5, 0)
+    assert accuracy["p_value"] == pytest.approx(2 / 32)
+    assert table.loc["filtered_accuracy", "p_value"] == 1.0  # no seed differs
+    assert table.loc["filtered_accuracy", "first_better"] == 0
+    assert (table.loc["detection_delay", "first_better"], table.loc["detection_delay", "second_better"]) == (5, 0)
+
+
+@pytest.mark.parametrize("task", ["valley", "corner"])
+def test_the_no_wrench_term_model_is_the_identifiable_one_without_its_wrench_term(task):
+    identifiable = identifiable_options(task)
+    without = model_options(task, "no-wrench-term")
+    assert identifiable["wrench_observation"] and "wrench_observation" not in without
+    assert without == {k: v for k, v in identifiable.items() if k not in ("wrench_observation", "wrench_min_std")}
+    assert model_options(task, "identifiable") == identifiable and model_options(task, "paper") == {}
+    assert set(MODELS) == {"paper", "identifiable", "no-wrench-term"}
 
 
 def test_bad_arguments_name_the_option(tmp_path):
