@@ -21,10 +21,13 @@ observation term. Only there does the comparison test what the paper claims: wit
 the wrench term, what the tool feels tells the phase whatever drives the
 transitions, and under the paper's model the phases are not identifiable; without
 it, the wrench reaches the phase only through the transitions (and the dynamics'
-input), on a model whose phases are otherwise identifiable. :func:`run_ablation` runs the sweep over tasks,
-feature sets, models and seeds with :func:`inference.runner.run_jobs` (resumable,
-parallel), :func:`summarise` gives mean and std per feature set, and
-:func:`plot_ablation` draws it. ``phasemodels ablate`` is :func:`run_ablate`.
+input), on a model whose phases are otherwise identifiable.
+
+:func:`run_ablation` runs the sweep over tasks, feature sets, models and seeds
+with :func:`inference.runner.run_jobs` (resumable, parallel), :func:`summarise`
+gives mean and std per feature set, :func:`margins` the paired margins of force
+over state with a signed-rank test, and :func:`plot_ablation` draws it.
+``phasemodels ablate`` is :func:`run_ablate`.
 
 Starting positions: the valley's two training demonstrations start on the left
 and on the right; the corner and the hose have one nominal start, so their
@@ -46,6 +49,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from scipy.stats import wilcoxon
 
 import inference
 from inference.runner import run_jobs
@@ -251,8 +255,6 @@ def margins(frame: pd.DataFrame, first: str = "force", second: str = "state") ->
     Wilcoxon signed-rank test of a zero median margin (seeds with no difference
     left out; 1 when no seed differs). Metrics that are NaN throughout are left out.
     """
-    from scipy.stats import wilcoxon
-
     rows = []
     for (task, model), group in frame.groupby(["task", "model"], sort=False):
         pairs = group.pivot(index="seed", columns="features", values=list(METRICS))
@@ -318,7 +320,8 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", nargs="+", default=list(FEATURES), choices=FEATURES,
                         help="transition feature sets (default: all four)")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS,
-                        help="the paper's model, the identifiable one, and the identifiable one without its wrench term (default: all)")
+                        help="the paper's model, the identifiable one, and the identifiable one without its "
+                             "wrench term (default: all three)")
     parser.add_argument("--seeds", type=int, default=10, help="number of seeds, 0 .. N-1 (default: 10)")
     parser.add_argument("--test-demos", type=int, default=4, help="unseen test demonstrations per seed (default: 4)")
     parser.add_argument("--reproduction-runs", type=int, default=2,
