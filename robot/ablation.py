@@ -123,14 +123,13 @@ def ablation_job(
     """
     from robot.sim import make_scene
 
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    options = model_options(task, model)
     if num_test < 1:
         raise ValueError(f"num_test must be at least 1, got {num_test}")
     scene = make_scene(task)
     demos = ablation_demonstrations(task, seed, NUM_TRAINING + num_test, speed)
     train, test = list(demos[:NUM_TRAINING]), list(demos[NUM_TRAINING:])
-    fitted = InputDrivenARHMM(scene.num_phases, features, **model_options(task, model))
+    fitted = InputDrivenARHMM(scene.num_phases, features, **options)
     started = time.perf_counter()
     with warnings.catch_warnings():
         # A restart that stops at max_iter is recorded in `converged`, not raised.
@@ -157,6 +156,8 @@ def ablation_job(
 
 def model_options(task: str, model: str) -> dict:
     """The :class:`~phasemodels.InputDrivenARHMM` options of one of :data:`MODELS` for ``task``."""
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     if model == "paper":
         return {}
     options = identifiable_options(task)

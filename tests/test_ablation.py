@@ -98,6 +98,8 @@ def test_the_no_wrench_term_model_is_the_identifiable_one_without_its_wrench_ter
     assert without == {k: v for k, v in identifiable.items() if k not in ("wrench_observation", "wrench_min_std")}
     assert model_options(task, "identifiable") == identifiable and model_options(task, "paper") == {}
     assert set(MODELS) == {"paper", "identifiable", "no-wrench-term"}
+    with pytest.raises(ValueError, match="model must be one of"):
+        model_options(task, "identifable")
 
 
 def test_bad_arguments_name_the_option(tmp_path):
