@@ -185,6 +185,9 @@ def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wrench-min-std", type=_non_negative, default=0.0, metavar="STD",
                         help="with --wrench-observation: smallest spread of each phase's wrench in contact "
                              "coordinates (0.2: the pressing force varies by about 20%% between demonstrations)")
+    parser.add_argument("--wrench-dof", type=_positive_float, default=None, metavar="NU",
+                        help="with --wrench-observation: a Student t with NU degrees of freedom in place of the "
+                             "Gaussian, so that a contact's impact sample does not widen its phase (4 is robust)")
     parser.add_argument("--mirror", choices=("x", "y", "z"), help="one phase for both sides of a chamfer symmetric about this axis")
     parser.add_argument("--ordered", action="store_true", help="phases only move forward in their order")
     parser.add_argument("--min-duration", type=_positive, default=1, metavar="STEPS",
@@ -207,7 +210,9 @@ def _model_options(args: argparse.Namespace) -> dict:
         raise UsageError("--min-duration above 1 needs --ordered")
     if args.sticking and args.min_duration > 1:
         raise UsageError("--sticking and --min-duration above 1 cannot be combined")
-    return {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std,
+    if args.wrench_dof is not None and not args.wrench_observation:
+        raise UsageError("--wrench-dof needs --wrench-observation")
+    return {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std, "wrench_dof": args.wrench_dof,
             "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
             "sticking": args.sticking, "dynamics_order": args.dynamics_order, "ridge": args.ridge}
 

@@ -30,7 +30,7 @@ from .sticking import (
 )
 from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import LogTransitionCache, SoftmaxTransitions
-from .wrench_observation import WrenchObservation, contact_coordinates
+from .wrench_observation import WrenchObservation, check_dof, contact_coordinates
 
 
 @dataclass(frozen=True)
@@ -91,8 +91,9 @@ class InputDrivenARHMM(nn.Module):
 
     The defaults are the paper's model. Options that make phases identifiable (each
     a component with its own exact M-step) go beyond it: ``wrench_observation``
-    adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)``, ``mirror`` makes the dynamics of
-    the two sides of a symmetric chamfer one phase, ``ordered`` makes the phases
+    adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)`` (a Student t with ``wrench_dof``),
+    ``mirror`` makes the dynamics of the two sides of a symmetric chamfer one
+    phase, ``ordered`` makes the phases
     run left to right, ``min_duration`` makes each of them last a minimum number of
     steps (:mod:`inference.duration`), ``sticking`` lets every phase begin with the
     tool sticking and end with it at rest (:mod:`phasemodels.sticking`),
@@ -113,6 +114,9 @@ class InputDrivenARHMM(nn.Module):
         wrench_min_std: smallest standard deviation of that Gaussian along any direction
             of the contact coordinates (0: none); 0.2 allows the about 20 % variation of
             the pressing force between demonstrations (:mod:`phasemodels.wrench_observation`).
+        wrench_dof: degrees of freedom of a Student t in place of that Gaussian (None: the
+            Gaussian); heavy tails leave a contact onset's impact sample out of the phase's
+            spread. 4 is the usual robust choice.
         mirror: ``"x"``, ``"y"`` or ``"z"``: reflect each step onto one side of the plane
             through the goal normal to that axis (:mod:`phasemodels.symmetry`).
         ordered: transitions only go forward in the phase order.
@@ -142,6 +146,7 @@ class InputDrivenARHMM(nn.Module):
         covariance_floor: float = 1e-6,
         wrench_observation: bool = False,
         wrench_min_std: float = 0.0,
+        wrench_dof: float | None = None,
         mirror: str | None = None,
         ordered: bool = False,
         min_duration: int = 1,
@@ -162,6 +167,9 @@ class InputDrivenARHMM(nn.Module):
             raise ValueError(f"wrench_min_std must be non-negative, got {wrench_min_std!r}")
         self.wrench_observation, self.mirror, self.ordered, self.init = wrench_observation, mirror, ordered, init
         self.wrench_min_std = float(wrench_min_std)
+        if wrench_dof is not None and not wrench_observation:
+            raise ValueError("wrench_dof needs wrench_observation=True")
+        self.wrench_dof = check_dof(wrench_dof)
         self.min_duration = check_min_duration(min_duration)
         if self.min_duration > 1 and not ordered:
             raise ValueError(f"min_duration={min_duration} needs ordered=True (phases that run left to right)")
@@ -223,7 +231,9 @@ class InputDrivenARHMM(nn.Module):
         self.emissions = nn.ModuleList([dynamics])
         if self.wrench_observation:
             self.emissions.append(
-                WrenchObservation(self._num_classes, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std)
+                WrenchObservation(
+                    self._num_classes, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std, dof=self.wrench_dof
+                )
             )
         self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
         if self.sticking:
@@ -546,7 +556,8 @@ class InputDrivenARHMM(nn.Module):
         duration = f", min_duration={self.min_duration}" if self.min_duration > 1 else ""
         sticking = ", sticking=True" if self.sticking else ""
         order = f", dynamics_order={self.dynamics_order}" if self.dynamics_order > 1 else ""
-        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}{sticking}{order}"
+        dof = f", wrench_dof={self.wrench_dof:g}" if self.wrench_dof is not None else ""
+        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}{sticking}{order}{dof}"
 
     def _require_built(self) -> None:
         if not self.is_built:

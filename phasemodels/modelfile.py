@@ -53,13 +53,14 @@ HYPERPARAMETERS = ("l2", "ridge", "covariance_floor")
 STRUCTURE_OPTIONS = {
     "wrench_observation": (bool,),
     "wrench_min_std": (int, float),
+    "wrench_dof": (int, float, type(None)),
     "mirror": (str, type(None)),
     "ordered": (bool,),
     "min_duration": (int,),
     "sticking": (bool,),
     "dynamics_order": (int,),
 }
-OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "min_duration": 1, "sticking": False, "dynamics_order": 1}
+OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "wrench_dof": None, "min_duration": 1, "sticking": False, "dynamics_order": 1}
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "fit_summary", "load_model", "save_model"]
 
@@ -89,7 +90,7 @@ class ModelHeader:
         custom_features: whether that function is a user callable (not built in).
         state_names, wrench_names, feature_names: the layout the model was fitted on.
         hyperparameters: ``l2``, ``ridge``, ``covariance_floor``.
-        options: the structural constructor options (``wrench_observation``, ``wrench_min_std``,
+        options: the structural constructor options (``wrench_observation``, ``wrench_min_std``, ``wrench_dof``,
             ``mirror``, ``ordered``, ``min_duration``, ``sticking``, ``dynamics_order``).
         dtype: ``"float64"`` or ``"float32"``.
         fit: the fit summary saved with the model (empty when none was given).

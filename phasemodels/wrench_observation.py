@@ -21,9 +21,24 @@ times the direction's angle, so ``min_std = 0.2`` says that a person presses
 about 20 % harder or softer from one demonstration to the next (and tilts the
 force by a few degrees), a spread that one or two demonstrations do not show
 within a phase. The M-step is the exact maximiser under that constraint.
+
+An optional ``dof`` nu makes the density over the contact coordinates a multivariate
+Student t with nu degrees of freedom (same location and scale matrix). A contact
+onset is an impact: its first sample can carry several times the force of the
+contact that follows (a box hitting a wall), and under a Gaussian that one sample
+widens the phase's covariance or pulls the phase's first steps into a class of
+their own, which BIC then pays for with an extra phase. The t is the Gaussian
+scale mixture ``c | u ~ N(mu_k, Lambda_k / u)``, ``u ~ Gamma(nu / 2, nu / 2)``, so
+EM stays exact with u as a further latent variable: given the phase class, u's
+posterior mean is ``(nu + w) / (nu + delta^2)`` (delta the Mahalanobis distance
+under the current parameters), and the M-step is the weighted mean and covariance
+with those weights (Liu and Rubin 1995; Peel and McLachlan 2000). nu = 4 is the
+robust default of Lange, Little and Taylor (1989).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -48,12 +63,22 @@ def contact_coordinates(wrench: Tensor, force_scale: float = 1.0, torque_scale: 
     return torch.cat(parts, -1), log_jacobian
 
 
+def check_dof(dof: float | None) -> float | None:
+    """``dof`` as a float (None stays None); ValueError unless it is a positive finite number."""
+    if dof is None:
+        return None
+    if isinstance(dof, bool) or not isinstance(dof, (int, float)) or not (0 < dof < math.inf):
+        raise ValueError(f"wrench_dof must be a positive number or None, got {dof!r}")
+    return float(dof)
+
+
 class WrenchObservation(nn.Module):
     """Per-phase wrench mean and covariance with a closed-form MAP M-step.
 
     The covariance has the inverse-Wishart floor of :mod:`inference.regression`,
     ``covariance_floor`` times the mean variance of the wrench over the data, and
-    its eigenvalues are at least ``min_std ** 2`` (see the module docstring).
+    its eigenvalues are at least ``min_std ** 2`` (see the module docstring). With
+    ``dof`` the density is a Student t with that many degrees of freedom.
     """
 
     observed_early = True
@@ -67,16 +92,19 @@ class WrenchObservation(nn.Module):
         force_scale: float = 1.0,
         torque_scale: float = 0.1,
         min_std: float = 0.0,
+        dof: float | None = None,
     ):
         super().__init__()
         if not min_std >= 0:
             raise ValueError(f"min_std must be non-negative, got {min_std!r}")
+        self.dof = check_dof(dof)
         self.num_phases, self.wrench_dim, self.covariance_floor = num_phases, wrench_dim, covariance_floor
         self.force_scale, self.torque_scale, self.min_std = force_scale, torque_scale, float(min_std)
         eye = torch.eye(wrench_dim, dtype=dtype)
         self.register_buffer("mean", torch.zeros(num_phases, wrench_dim, dtype=dtype))
         self.register_buffer("scale_tril", eye.expand(num_phases, wrench_dim, wrench_dim).clone())
         self.register_buffer("prior_scale", torch.zeros(wrench_dim, wrench_dim, dtype=dtype))
+        self.starting = False  # set by set_prior: the next M-step, from initial labels, has no fit to weight by
 
     @property
     def covariance(self) -> Tensor:
@@ -92,12 +120,28 @@ class WrenchObservation(nn.Module):
         wrench, _ = self.contact_coordinates(data.wrench[data.mask])
         scale = self.covariance_floor * wrench.var(0).mean().clamp_min(torch.finfo(wrench.dtype).tiny)
         self.prior_scale = scale * torch.eye(self.wrench_dim, dtype=wrench.dtype, device=wrench.device)
+        self.starting = True
 
     def log_likelihood(self, data) -> Tensor:
-        """``(N, T, K)`` log density of w_t: the Gaussian of c(w_t) plus the log-Jacobian."""
+        """``(N, T, K)`` log density of w_t: the Gaussian (or t) of c(w_t) plus the log-Jacobian."""
         coordinates, log_jacobian = self.contact_coordinates(data.wrench)
-        normal = torch.distributions.MultivariateNormal(self.mean, scale_tril=self.scale_tril, validate_args=False)
-        return normal.log_prob(coordinates[..., None, :]) + log_jacobian[..., None]
+        if self.dof is None:
+            density = torch.distributions.MultivariateNormal(self.mean, scale_tril=self.scale_tril, validate_args=False)
+        else:
+            from pyro.distributions import MultivariateStudentT
+
+            dof = torch.tensor(self.dof, dtype=self.mean.dtype, device=self.mean.device)
+            density = MultivariateStudentT(dof, self.mean, self.scale_tril, validate_args=False)
+        return density.log_prob(coordinates[..., None, :]) + log_jacobian[..., None]
+
+    def scale_weights(self, coordinates: Tensor) -> Tensor:
+        """``(n, K)`` E[u | c, class k] = (nu + w) / (nu + delta^2) of contact coordinates ``(n, w)``
+        under the current parameters (ones for the Gaussian and for the first M-step of a fit)."""
+        if self.dof is None or self.starting:
+            return coordinates.new_ones(coordinates.shape[0], self.num_phases)
+        residual = (coordinates[:, None, :] - self.mean).transpose(0, 1)[..., None]  # (K, n, w, 1)
+        whitened = torch.linalg.solve_triangular(self.scale_tril[:, None], residual, upper=False)[..., 0]
+        return ((self.dof + self.wrench_dim) / (self.dof + whitened.square().sum(-1))).T
 
     def m_step(self, data, gamma: Tensor) -> None:
         """Weighted mean and (floored) covariance of c(w) from phase posteriors ``gamma (N, T, K)``.
@@ -107,17 +151,26 @@ class WrenchObservation(nn.Module):
         L at the optimal mean, depends on L's eigenvalues ``d`` along S's eigenvectors
         through ``-log d - s / d`` each, whose maximum over ``d >= min_std ** 2`` is
         ``max(s, min_std ** 2)``.
+
+        With ``dof`` the E-step's scale weights u (:meth:`scale_weights`, from the
+        parameters before this update) weight the mean and the scatter, while the
+        log-determinant keeps the phase weights: the covariance is the u-weighted
+        scatter (plus the floor) over the sum of the phase weights.
         """
         wrench, _ = self.contact_coordinates(data.wrench[data.mask])
+        weights = gamma[data.mask]
+        scaled = weights * self.scale_weights(wrench)
         no_inputs = wrench[:, :0]
-        fit = weighted_linear_regression(no_inputs, wrench, gamma[data.mask].T, no_inputs.new_zeros(0), self.prior_scale)
+        fit = weighted_linear_regression(no_inputs, wrench, scaled.T, no_inputs.new_zeros(0), self.prior_scale)
         self.mean = fit.intercepts
-        covariance = fit.covariances
+        total = weights.sum(0).clamp_min(torch.finfo(weights.dtype).tiny)
+        covariance = fit.covariances * (fit.total_weight.clamp_min(torch.finfo(weights.dtype).tiny) / total)[:, None, None]
         if self.min_std > 0:
             values, vectors = torch.linalg.eigh(covariance)
             covariance = (vectors * values.clamp_min(self.min_std**2)[..., None, :]) @ vectors.transpose(-1, -2)
             covariance = 0.5 * (covariance + covariance.transpose(-1, -2))
         self.scale_tril = torch.linalg.cholesky(covariance)
+        self.starting = False
 
     def log_prior(self) -> Tensor:
         """Log density of the inverse-Wishart floor (up to a constant)."""

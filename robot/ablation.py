@@ -162,8 +162,7 @@ def model_options(task: str, model: str) -> dict:
         return {}
     options = identifiable_options(task)
     if model == "no-wrench-term":
-        for name in ("wrench_observation", "wrench_min_std"):
-            options.pop(name)
+        options = {name: value for name, value in options.items() if not name.startswith("wrench_")}
     return options
 
 

@@ -22,6 +22,7 @@ from .sim.scenes import make_scene
 IDENTIFIABLE = {
     "wrench_observation": True,
     "wrench_min_std": 0.2,
+    "wrench_dof": 4.0,
     "ordered": True,
     "sticking": True,
     "dynamics_order": 2,
@@ -31,7 +32,11 @@ IDENTIFIABLE = {
 
 ``wrench_min_std`` 0.2: the simulated demonstrator's pressing force varies by about
 20 % between demonstrations (its stiffness and press-depth spreads), which two
-training demonstrations do not show within a phase. ``sticking``: the simulated
+training demonstrations do not show within a phase. ``wrench_dof`` 4: every
+simulated contact starts with an impact, one sample with two to four times the
+force of the contact that follows; under a Gaussian that sample takes a phase's
+sticking class for itself, the stick that follows is left to the sliding class,
+and BIC pays for an extra phase that puts it back. ``sticking``: the simulated
 hand pulls the tool along minimum-jerk segments that start and end at rest, so
 each contact phase begins with a stick (:mod:`phasemodels.sticking`).
 ``dynamics_order`` 2: the hand is a spring-damper, so the tool carries its velocity
@@ -79,9 +84,11 @@ def evaluate_task(
     return scores
 
 
-def bic_choice(task: str, seed: int, num_demos: int, model_options: dict[str, Any], max_phases: int | None = None) -> int:
-    """The number of phases BIC picks from ``num_demos`` demonstrations of ``task``."""
+def bic_choice(
+    task: str, seed: int, num_demos: int, model_options: dict[str, Any], max_phases: int | None = None, restarts: int = 4
+) -> int:
+    """The number of phases BIC picks from ``num_demos`` demonstrations of ``task`` (``restarts`` EM starts per K)."""
     demos = simulate_demonstrations(task, num_demos, seed)
     max_phases = max_phases or task_phases(task) + 2
-    result = select_phases(demos, max_phases=max_phases, criterion="bic", restarts=2, seed=seed, progress=False, **model_options)
+    result = select_phases(demos, max_phases=max_phases, criterion="bic", restarts=restarts, seed=seed, progress=False, **model_options)
     return int(result.best)

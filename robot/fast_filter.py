@@ -100,9 +100,13 @@ class FastPhaseFilter:
         self._wrench = None
         if len(model.emissions) == 2:
             term = model.emissions[1]
-            wrench_scale = _numpy(term.scale_tril)
-            constant = -np.log(np.diagonal(wrench_scale, axis1=1, axis2=2)).sum(-1) - 0.5 * term.wrench_dim * math.log(2 * math.pi)
-            self._wrench = (_numpy(term.mean), np.linalg.inv(wrench_scale), constant, term.force_scale, term.torque_scale)
+            wrench_scale, w, dof = _numpy(term.scale_tril), term.wrench_dim, term.dof
+            constant = -np.log(np.diagonal(wrench_scale, axis1=1, axis2=2)).sum(-1)
+            if dof is None:
+                constant = constant - 0.5 * w * math.log(2 * math.pi)
+            else:  # the Student t's normaliser
+                constant = constant + math.lgamma(0.5 * (dof + w)) - math.lgamma(0.5 * dof) - 0.5 * w * math.log(dof * math.pi)
+            self._wrench = (_numpy(term.mean), np.linalg.inv(wrench_scale), constant, term.force_scale, term.torque_scale, dof)
         transitions = model.transitions
         self._initial_weights = _numpy(transitions.initial_weights)  # (K, D)
         self._transition_weights = _numpy(transitions.transition_weights)  # (K, K, D)
@@ -245,7 +249,7 @@ class FastPhaseFilter:
         return -0.5 * np.sum(whitened * whitened, -1) + self._dynamics_constant
 
     def _wrench_term(self, force: np.ndarray) -> np.ndarray:
-        mean, whiten, constant, force_scale, torque_scale = self._wrench
+        mean, whiten, constant, force_scale, torque_scale, dof = self._wrench
         parts, log_jacobian = [], 0.0
         for start, scale in ((0, force_scale), (3, torque_scale)):
             vector = force[start : start + 3]
@@ -257,4 +261,6 @@ class FastPhaseFilter:
             parts.append(vector * ratio)
             log_jacobian += -math.log1p(magnitude / scale) + (vector.shape[0] - 1) * math.log(ratio)
         whitened = (whiten @ (np.concatenate(parts) - mean)[:, :, None])[:, :, 0]
-        return -0.5 * np.sum(whitened * whitened, -1) + constant + log_jacobian
+        squared = np.sum(whitened * whitened, -1)
+        exponent = -0.5 * squared if dof is None else -0.5 * (dof + mean.shape[-1]) * np.log1p(squared / dof)
+        return exponent + constant + log_jacobian

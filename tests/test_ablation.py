@@ -95,7 +95,7 @@ def test_the_no_wrench_term_model_is_the_identifiable_one_without_its_wrench_ter
     identifiable = identifiable_options(task)
     without = model_options(task, "no-wrench-term")
     assert identifiable["wrench_observation"] and "wrench_observation" not in without
-    assert without == {k: v for k, v in identifiable.items() if k not in ("wrench_observation", "wrench_min_std")}
+    assert without == {k: v for k, v in identifiable.items() if not k.startswith("wrench_")}
     assert model_options(task, "identifiable") == identifiable and model_options(task, "paper") == {}
     assert set(MODELS) == {"paper", "identifiable", "no-wrench-term"}
     with pytest.raises(ValueError, match="model must be one of"):

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy.stats import multivariate_normal
+from scipy.stats import multivariate_normal, multivariate_t
 
 import inference
 import phasemodels as pm
@@ -21,6 +21,7 @@ CONFIGS = {
     "all": dict(wrench_observation=True, ordered=True, mirror="x"),
     "order2": dict(dynamics_order=2),
     "order3+mirror": dict(dynamics_order=3, mirror="x", wrench_observation=True),
+    "wrench-t+ordered": dict(wrench_observation=True, wrench_dof=4.0, ordered=True),
 }
 
 
@@ -60,7 +61,11 @@ def reference_log_joint(model, demo, path):
         if model.wrench_observation:
             observation = model.emissions[1]
             c, log_jacobian = observation.contact_coordinates(torch.as_tensor(w))
-            total += multivariate_normal(observation.mean[phase].numpy(), observation.covariance[phase].numpy()).logpdf(c.numpy())
+            mean, covariance = observation.mean[phase].numpy(), observation.covariance[phase].numpy()
+            if observation.dof is None:
+                total += multivariate_normal(mean, covariance).logpdf(c.numpy())
+            else:
+                total += multivariate_t(mean, covariance, df=observation.dof).logpdf(c.numpy())
             total += float(log_jacobian)
     return total
 

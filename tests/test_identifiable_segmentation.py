@@ -9,9 +9,10 @@ wrench observation's spread (``wrench_min_std``): a test demonstration that pres
 harder than both training ones is otherwise pushed out of the corner phase.
 
 BIC must choose the true number of phases from one and from two demonstrations.
-Over seeds 0-14 it does in 84 of 90 cases (the closing measurements of the
-identifiable options); the test runs seed 0 of every task, which guards the
-choice without the hour the full table takes.
+With four EM restarts per K it does in all 30 cases of seeds 0-4 (the closing
+measurements of the identifiable options, whose Student-t wrench term keeps a
+contact's impact sample from costing an extra phase); the test runs seed 0 of
+every task, which guards the choice without the hour the full table takes.
 """
 
 import pytest

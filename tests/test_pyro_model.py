@@ -45,7 +45,9 @@ def observation_log_prob(trace):
     return node["fn"].log_prob(node["value"])
 
 
-@pytest.mark.parametrize("options", [{}, {"wrench_observation": True}, {"ordered": True}], ids=str)
+@pytest.mark.parametrize(
+    "options", [{}, {"wrench_observation": True}, {"wrench_observation": True, "wrench_dof": 4.0}, {"ordered": True}], ids=str
+)
 @pytest.mark.parametrize("bayesian", [False, True], ids=["param", "sample"])
 def test_log_marginal_likelihood_equals_forward_pass(options, bayesian):
     model, data = fitted_model([150, 90, 120], **options)

@@ -80,9 +80,9 @@ def test_bad_phase_order_raises():
 @pytest.mark.parametrize(
     "options",
     [OPTIONS, {}, dict(OPTIONS, sticking=True), dict(sticking=True), dict(OPTIONS, sticking=True, dynamics_order=2),
-     dict(dynamics_order=3)],
+     dict(dynamics_order=3), dict(OPTIONS, sticking=True, wrench_dof=4.0)],
     ids=["wrench+mirror+ordered", "paper", "wrench+mirror+ordered+sticking", "sticking",
-         "wrench+mirror+ordered+sticking+order2", "order3"],
+         "wrench+mirror+ordered+sticking+order2", "order3", "wrench-t+mirror+ordered+sticking"],
 )
 def test_fast_filter_equals_the_torch_filter(valley_model, options):
     demos, model, _ = valley_model
