@@ -93,11 +93,11 @@ class InputDrivenARHMM(nn.Module):
     a component with its own exact M-step) go beyond it: ``wrench_observation``
     adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)`` (a Student t with ``wrench_dof``),
     ``mirror`` makes the dynamics of the two sides of a symmetric chamfer one
-    phase, ``ordered`` makes the phases
-    run left to right, ``min_duration`` makes each of them last a minimum number of
-    steps (:mod:`inference.duration`), ``sticking`` lets every phase begin with the
-    tool sticking and end with it at rest (:mod:`phasemodels.sticking`),
-    ``dynamics_order`` 2 lets each step depend on the one before (:mod:`phasemodels.dynamics`).
+    phase, ``ordered`` makes the phases run left to right, ``min_duration`` makes
+    each of them last a minimum number of steps (:mod:`inference.duration`),
+    ``sticking`` lets every phase begin with the tool sticking and end with it at
+    rest (:mod:`phasemodels.sticking`), ``dynamics_order`` 2 lets each step depend
+    on the one before (:mod:`phasemodels.dynamics`).
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,

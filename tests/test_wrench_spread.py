@@ -1,4 +1,4 @@
-"""The wrench observation's smallest spread (``wrench_min_std``): exact M-step, exact posteriors, recorded."""
+"""The wrench observation's smallest spread (``wrench_min_std``): exact M-step, exact posteriors; both wrench options recorded."""
 
 import itertools
 
@@ -64,14 +64,15 @@ def test_posteriors_match_enumeration_with_the_spread():
     np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
 
 
-def test_spread_is_recorded_in_the_model_file(tmp_path):
-    model, demos = fitted_model(OPTIONS)
-    loaded, header = load_model(save_model(model, tmp_path / "spread.safetensors"))
-    assert header.options["wrench_min_std"] == MIN_STD and loaded.wrench_min_std == MIN_STD
+@pytest.mark.parametrize("name, value", [("wrench_min_std", MIN_STD), ("wrench_dof", 4.0)])
+def test_the_wrench_options_are_recorded_in_the_model_file(tmp_path, name, value):
+    model, demos = fitted_model({"wrench_observation": True, name: value})
+    loaded, header = load_model(save_model(model, tmp_path / "option.safetensors"))
+    assert header.options[name] == value and getattr(loaded, name) == value
     assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
     plain, _ = fitted_model(dict(wrench_observation=True))
     _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
-    assert "wrench_min_std" not in header.options  # files without it read as before
+    assert name not in header.options  # files without it read as before
 
 
 def test_fit_flag_and_its_check():

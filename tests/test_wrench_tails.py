@@ -1,4 +1,8 @@
-"""The Student-t wrench observation (``wrench_dof``): exact EM step, monotone EM, robust to impacts, recorded."""
+"""The Student-t wrench observation (``wrench_dof``): exact EM step, monotone EM, robust to impacts, its flag.
+
+The model file records it (``test_wrench_spread``); the exact posteriors with it are
+checked against enumeration in ``test_components``.
+"""
 
 import numpy as np
 import pytest
@@ -7,7 +11,7 @@ import torch
 import inference
 import phasemodels as pm
 from phasemodels.demonstration import Demonstration
-from phasemodels.modelfile import load_model, save_model
+from phasemodels.modelfile import load_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
 from phasemodels.wrench_observation import WrenchObservation
 from test_cli import phasemodels
@@ -105,16 +109,6 @@ def test_an_impact_sample_leaves_the_t_phase_as_it_was():
     # And the Gaussian's spread grows by about 1 + delta^2 / n ~ 7 times.
     gaussian = [float(torch.linalg.det(fits[None, name][0].covariance[0])) for name in ("clean", "impact")]
     assert gaussian[1] > 3 * gaussian[0]
-
-
-def test_the_degrees_of_freedom_are_recorded_in_the_model_file(tmp_path):
-    model, demos = fitted_model(OPTIONS)
-    loaded, header = load_model(save_model(model, tmp_path / "tails.safetensors"))
-    assert header.options["wrench_dof"] == DOF and loaded.wrench_dof == DOF
-    assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
-    plain, _ = fitted_model(dict(wrench_observation=True))
-    _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
-    assert "wrench_dof" not in header.options  # files without it read as before
 
 
 def test_bad_degrees_of_freedom_are_refused():
