@@ -402,11 +402,15 @@ def test_fake_runs_from_the_command_line():
         process = subprocess.Popen(
             [sys.executable, "-m", "robot.fri.fake", "--port", str(backend.address[1]), "--cycle", "0.01",
              "--cycles", "30"], stdout=subprocess.PIPE, text=True)
-        threading.Thread(target=lambda: (process.wait(), backend.stop()), daemon=True).start()
+        # The run ends when the fake falls silent: the backend's own timeout, 5 s for the fake
+        # to start, then 2 s. (Stopping the backend when the fake exits raced with a main
+        # thread that a loaded machine had not yet scheduled: the queued measurements were
+        # never read.)
         ticks = 0
         while backend.tick():
             backend.send(PUSH)
             ticks += 1
+            backend.timeout = 2.0
         output, _ = process.communicate(timeout=10)
     summary = json.loads(output)
     stats = summary["stats"]
