@@ -132,7 +132,7 @@ def _check_figure_format(path: Path) -> None:
 
 def _save_figure(figure, path: Path) -> None:
     fmt = path.suffix.lstrip(".").lower()
-    write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120))
+    write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120), overwrite=True)
 
 
 def segmentation_table(model, demo):
@@ -346,7 +346,7 @@ def run_segment(args: argparse.Namespace) -> int:
     if out is None:
         table.to_csv(sys.stdout, index=False)
     else:
-        write_atomically(out, lambda temporary: table.to_csv(temporary, index=False))
+        write_atomically(out, lambda temporary: table.to_csv(temporary, index=False), overwrite=args.force)
     return 0
 
 

@@ -192,10 +192,6 @@ def save_demonstration(
                 f"{path}: extra column {name!r} has shape {values.shape}, expected ({demo.num_samples},)"
             )
         table[name] = values
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists already; pass overwrite=True to replace it")
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"{path}: directory {path.parent} does not exist")
     frame = pd.DataFrame(table)
     def write(temporary: Path) -> None:
         if file_format == ".csv":
@@ -204,7 +200,7 @@ def save_demonstration(
         else:
             frame.to_parquet(temporary, index=False)
 
-    write_atomically(path, write)
+    write_atomically(path, write, overwrite=overwrite)
     return path
 
 

@@ -189,7 +189,7 @@ def save_model(
     except (TypeError, ValueError) as error:
         raise ModelFileError(path, f"the fit summary or extras are not plain JSON ({error})") from None
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "header": text}
-    write_atomically(path, lambda temporary: save_file(tensors, str(temporary), metadata=metadata))
+    write_atomically(path, lambda temporary: save_file(tensors, str(temporary), metadata=metadata), overwrite=overwrite)
     return path
 
 
