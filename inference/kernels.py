@@ -22,6 +22,9 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
+import warnings
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -31,6 +34,53 @@ import torch
 # pool nor needs TBB. An explicit NUMBA_THREADING_LAYER wins.
 if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
+
+
+def _cache_probe() -> None:
+    """A function of this file for :func:`_numba_cache` to try numba's cache locators with."""
+
+
+def _cache_directories() -> list[Path]:
+    """Where the kernels' cache may go when numba finds no place itself, in order of preference."""
+    user_cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return [Path(user_cache) / "phasemodels", Path(tempfile.gettempdir()) / f"phasemodels-numba-{os.getuid()}"]
+
+
+def _numba_cache() -> bool:
+    """Whether the kernels are cached on disk; points numba at a writable directory where needed.
+
+    numba caches beside this file (``__pycache__``), in ``NUMBA_CACHE_DIR`` when the
+    user sets it, or in its user-wide cache directory, and refuses ``cache=True``
+    with a RuntimeError where it can write none of them (a read-only install and an
+    unwritable home). Then the cache goes to ``$XDG_CACHE_HOME/phasemodels`` (by
+    default ``~/.cache/phasemodels``), else to a directory of the user's in the
+    temporary directory; where none of these can be written either, the kernels are
+    compiled anew in every process, with a warning.
+    """
+    try:
+        numba.njit(cache=True)(_cache_probe)
+        return True
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        pass
+    for directory in _cache_directories():
+        try:
+            directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=directory).close()
+        except OSError:
+            continue
+        numba.config.CACHE_DIR = str(directory)
+        return True
+    warnings.warn(
+        "no writable directory for numba's cache (beside the package, NUMBA_CACHE_DIR, the user's cache "
+        "directory, the temporary directory): the compiled kernels are compiled anew in every process; "
+        "set NUMBA_CACHE_DIR to a writable directory to keep them",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return False
+
+
+_CACHE = _numba_cache()
 
 _SPARSE_LOG_RATIO = -700.0  # smallest log transition, relative to its step's largest, kept in probability space
 # Steps or samples the kernels process together, so that their loops over them vectorise.
@@ -42,7 +92,7 @@ def use_torch_threads() -> None:
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
 
 
-@numba.njit(parallel=True, cache=True, error_model="numpy")
+@numba.njit(parallel=True, cache=_CACHE, error_model="numpy")
 def scaled_forward_backward(log_initial, log_transition, log_likelihood, lengths, gamma, xi, log_norm):
     """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding) and ``log_norm (N,)``.
 
@@ -170,7 +220,7 @@ _LN2_HIGH = 6.93147180369123816490e-01
 _LN2_LOW = 1.90821492927058770002e-10
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=_CACHE)
 def exp_nonpositive(x):
     """``exp(x)`` for ``x <= 0`` (-inf included) within one unit in the last place, in code that vectorises.
 
@@ -209,7 +259,7 @@ _SMALLEST_NORMAL = 2.2250738585072014e-308
 _TWO_54 = 18014398509481984.0
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=_CACHE, error_model="numpy")
 def log_positive(x):
     """``log(x)`` for positive finite ``x`` (subnormals included) within one unit in the last place, in code that vectorises.
 
@@ -248,7 +298,7 @@ def log_positive(x):
     return k * _LN2_HIGH - ((half_square - (s * (half_square + r) + k * _LN2_LOW)) - f)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=_CACHE, inline="always")
 def _block_logits(weights, phi, count, logit, largest):
     """``logit[b] = weights . phi[:, b]`` for the first ``count`` samples of a block, and
     ``largest[b]`` raised to it (a comparison, which vectorises where ``max()`` does not)."""
@@ -262,7 +312,7 @@ def _block_logits(weights, phi, count, logit, largest):
         largest[b] = logit[b] if logit[b] > largest[b] else largest[b]
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
+@numba.njit(cache=_CACHE, inline="always", error_model="numpy")
 def _block_log_softmax(weights, classes, reached, phi, count, log_prob, prob, log_norm, norm):
     """One row's log softmax ``log_prob[a]`` and softmax ``prob[a]`` of class ``classes[a]`` over its
     ``reached`` classes, for the first ``count`` samples of a block (``log_norm``, ``norm``: scratch)."""
@@ -284,7 +334,7 @@ def _block_log_softmax(weights, classes, reached, phi, count, log_prob, prob, lo
             log_prob[a, b] -= log_norm[b]
 
 
-@numba.njit(parallel=True, cache=True, error_model="numpy")
+@numba.njit(parallel=True, cache=_CACHE, error_model="numpy")
 def softmax_log_probabilities(features, weights, classes, class_counts, out):
     """``out[t, r, j] = log softmax_j(W_r phi_t)`` over the classes ``classes[r, :class_counts[r]]``, -inf elsewhere.
 
@@ -322,7 +372,7 @@ def softmax_log_probabilities(features, weights, classes, class_counts, out):
                         out[start + b, r, j] = result[r, j, b]
 
 
-@numba.njit(parallel=True, cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
+@numba.njit(parallel=True, cache=_CACHE, error_model="numpy", fastmath={"reassoc", "contract"})
 def softmax_newton_sums(
     features, counts, weights, classes, class_counts, pairs, pair_columns, pair_counts, log_probs, given,
     objective, gradient, moments,
@@ -430,7 +480,7 @@ def softmax_newton_sums(
                             log_probs[start + b, r, j] = result[r, j, b]
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=_CACHE, inline="always")
 def _stacked_columns(regressors, inputs, targets, shift, block, z):
     """Load block ``block`` of ``_BLOCK`` steps (blocks numbered chain by chain) into ``z``.
 
@@ -457,7 +507,7 @@ def _stacked_columns(regressors, inputs, targets, shift, block, z):
     return n, start, count
 
 
-@numba.njit(parallel=True, cache=True, fastmath={"contract"})
+@numba.njit(parallel=True, cache=_CACHE, fastmath={"contract"})
 def whitened_residual_log_density(regressors, inputs, targets, whitening, constant, out):
     """``out[n, t, k] = constant[k] - |G_k z_nt|^2 / 2`` with ``z = [regressors, inputs, 1, targets]``.
 
@@ -496,7 +546,7 @@ def whitened_residual_log_density(regressors, inputs, targets, whitening, consta
                     out[n, start + b, k] = constant[k] - 0.5 * squares[b]
 
 
-@numba.njit(parallel=True, cache=True, fastmath={"reassoc", "contract"})
+@numba.njit(parallel=True, cache=_CACHE, fastmath={"reassoc", "contract"})
 def weighted_stacked_moments(regressors, inputs, targets, shift, weights, mask, out):
     """``out[c, k]`` = sum over chunk c of the valid steps of ``weights[n, t, k] z z^T`` (``(C, K, q, q)``).
 

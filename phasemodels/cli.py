@@ -13,14 +13,16 @@ import os
 import sys
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
-from phasemodels.files import write_atomically
+from phasemodels.files import check_not_an_input, write_atomically
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 FEATURE_CHOICES = ("force", "state", "force+state", "none")
+DEFAULT_MAX_PHASES = 8
 
 
 class UsageError(ValueError):
@@ -72,6 +74,47 @@ def _load_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
     return load_demonstrations(list(paths))
 
 
+def _load_fittable_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
+    """:func:`_load_demos`, refusing numbers a fit cannot standardise (:func:`phasemodels.io.check_magnitudes`)."""
+    from phasemodels.io import check_magnitudes
+
+    demos = _load_demos(paths, args)
+    check_magnitudes(demos)
+    return demos
+
+
+def _check_phase_count(requested: int | None, option: str, bound) -> int:
+    """A number of phases within what the data support (``bound``: a :class:`phasemodels.selection.PhaseBound`).
+
+    ``None`` (an option left at its default) is :data:`DEFAULT_MAX_PHASES`, or the bound where that is lower.
+    """
+    if requested is None:
+        return min(DEFAULT_MAX_PHASES, bound.phases)
+    if requested > bound.phases:
+        raise UsageError(f"{option} {requested}: {bound.reason}")
+    return requested
+
+
+@contextmanager
+def _numerical_failures(demos: Sequence) -> Iterator[None]:
+    """Turn a linear-algebra failure while fitting ``demos`` into one line naming their files (exit status 2).
+
+    Magnitudes are checked when the files are loaded; what still fails (a singular
+    covariance of a few odd samples, an objective that becomes NaN) is the data's.
+    """
+    import torch
+
+    try:
+        yield
+    except (torch.linalg.LinAlgError, FloatingPointError) as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        names = ", ".join(demo.name for demo in demos)
+        raise UsageError(
+            f"{names}: fitting failed numerically ({reason}); check these files for outliers and units "
+            "(docs/files.md), or fit with a larger --ridge or fewer phases"
+        ) from None
+
+
 def _phases(text: str) -> int | str:
     """``--phases``: a positive integer or ``auto``."""
     if text == "auto":
@@ -110,16 +153,44 @@ def _finite_number(text: str, kind: str, accept) -> float:
     return value
 
 
-def _check_output(path: str | os.PathLike, force: bool) -> Path:
-    """An output path that may be written: refuse an existing file without ``--force``."""
+def _check_output(path: str | os.PathLike, force: bool, inputs: Sequence[str | os.PathLike] = ()) -> Path:
+    """An output path that may be written, checked before the work starts.
+
+    Refuses a file the same command reads (also with ``--force``), an existing file
+    without ``--force``, a directory, and a missing or unwritable directory. This
+    check is early, so that a long fit does not run only to fail at its end; the
+    final word on an existing file is :func:`~phasemodels.files.write_atomically`'s
+    exclusive creation when the output is written.
+    """
     path = Path(path)
-    if path.exists() and not force:
-        raise UsageError(f"{path}: exists already; pass --force to replace it")
+    check_not_an_input(path, inputs)
     if path.is_dir():
         raise UsageError(f"{path}: is a directory")
-    if not path.parent.is_dir():
-        raise UsageError(f"{path}: directory {path.parent} does not exist")
+    if (path.exists() or path.is_symlink()) and not force:
+        raise UsageError(f"{path}: exists already; pass --force to replace it")
+    _check_writable_directory(path, path.parent)
     return path
+
+
+def check_output_directory(directory: str | os.PathLike) -> Path:
+    """A directory that outputs may be written into (created later if missing), checked before the work starts.
+
+    Refuses an existing file and a directory that cannot be created or written.
+    """
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise UsageError(f"{directory}: is not a directory; give a directory for the output files")
+    existing = next(parent for parent in (directory, *directory.parents) if parent.exists())
+    _check_writable_directory(directory, existing)
+    return directory
+
+
+def _check_writable_directory(path: Path, directory: Path) -> None:
+    """Refuse writing ``path`` when ``directory`` (where it goes) is missing or not writable."""
+    if not directory.is_dir():
+        raise UsageError(f"{path}: directory {directory} does not exist")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise UsageError(f"{path}: directory {directory} is not writable")
 
 
 def _check_figure_format(path: Path) -> None:
@@ -130,9 +201,11 @@ def _check_figure_format(path: Path) -> None:
         raise UsageError(f"{path}: unknown figure format {path.suffix!r}; use one of {', '.join(sorted(formats))}")
 
 
-def _save_figure(figure, path: Path) -> None:
+def save_figure(figure, path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Write a matplotlib figure through :func:`~phasemodels.files.write_atomically` (format from the suffix)."""
+    path = Path(path)
     fmt = path.suffix.lstrip(".").lower()
-    write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120), overwrite=True)
+    return write_atomically(path, lambda temporary: figure.savefig(temporary, format=fmt, dpi=120), overwrite=overwrite)
 
 
 def segmentation_table(model, demo):
@@ -165,7 +238,8 @@ def segmentation_table(model, demo):
 def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("demos", nargs="+", metavar="DEMO", help="demonstration files (CSV, Parquet, or ROS bags)")
     parser.add_argument("--phases", type=_phases, default="auto", help="number of phases, or 'auto' (BIC); default auto")
-    parser.add_argument("--max-phases", type=_positive, default=8, help="largest K tried by --phases auto (default 8)")
+    parser.add_argument("--max-phases", type=_positive, default=None,
+                        help=f"largest K tried by --phases auto (default {DEFAULT_MAX_PHASES}, or fewer where the data support fewer)")
     parser.add_argument("--transition-features", choices=FEATURE_CHOICES, default="force")
     parser.add_argument("--restarts", type=_positive, default=3, help="EM initialisations (default 3)")
     parser.add_argument("--seed", type=int, default=0)
@@ -222,7 +296,7 @@ def run_fit(args: argparse.Namespace) -> int:
     import inference
     from phasemodels.model import InputDrivenARHMM
     from phasemodels.modelfile import fit_summary, save_model
-    from phasemodels.selection import select_phases
+    from phasemodels.selection import max_supported_phases, select_phases
 
     options = _model_options(args)
     if args.min_duration > 1 and args.method == "svi":
@@ -231,31 +305,34 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--method svi has no sticking sub-states; use --method em")
     if args.dynamics_order > 1 and args.method == "svi":
         raise UsageError("--method svi has first-order dynamics only; use --method em")
-    out = _check_output(args.out, args.force)
+    out = _check_output(args.out, args.force, args.demos)
     fit_svi = _svi_fitter() if args.method == "svi" else None
     if args.method == "svi" and fit_svi is None:
         raise UsageError("--method svi: svi is not available yet")
-    demos = _load_demos(args.demos, args)
+    demos = _load_fittable_demos(args.demos, args)
+    bound = max_supported_phases(demos, args.transition_features, **options)
     fit_options = {"max_iter": args.max_iter}
-    if args.phases == "auto":
-        selection = select_phases(
-            demos, args.max_phases, "bic", args.transition_features, args.restarts, args.seed,
-            fit_options=fit_options, **options,
-        )
-        print(selection.table.to_string(index=False))
-        print(f"chosen K = {selection.best} (by bic)")
-        n_phases, model, result = selection.best, selection.best_model, selection.fits[selection.best]
-    else:
-        n_phases = args.phases
-        model = InputDrivenARHMM(n_phases, args.transition_features, **options)
-        result = inference.fit_em(model, demos, restarts=args.restarts, seed=args.seed, **fit_options)
-    summary = fit_summary(result, args.restarts, "em", seed=args.seed)
-    if fit_svi is not None:  # SVI starts from the EM fit, as inference.fit_svi asks
-        svi = fit_svi(model, demos, seed=args.seed)
-        summary.update(method="svi", initialised_by="em", log_likelihood=float(svi.log_likelihood),
-                       log_likelihood_per_step=float(svi.log_likelihood) / summary["num_steps"], svi_steps=len(svi.elbo))
-    summary["demonstrations"] = [demo.name for demo in demos]
-    extras = None if args.no_primitives else _lazy("robot.commands", "attach_primitives")(model, demos)
+    with _numerical_failures(demos):
+        if args.phases == "auto":
+            max_phases = _check_phase_count(args.max_phases, "--max-phases", bound)
+            selection = select_phases(
+                demos, max_phases, "bic", args.transition_features, args.restarts, args.seed,
+                fit_options=fit_options, **options,
+            )
+            print(selection.table.to_string(index=False))
+            print(f"chosen K = {selection.best} (by bic)")
+            n_phases, model, result = selection.best, selection.best_model, selection.fits[selection.best]
+        else:
+            n_phases = _check_phase_count(args.phases, "--phases", bound)
+            model = InputDrivenARHMM(n_phases, args.transition_features, **options)
+            result = inference.fit_em(model, demos, restarts=args.restarts, seed=args.seed, **fit_options)
+        summary = fit_summary(result, args.restarts, "em", seed=args.seed)
+        if fit_svi is not None:  # SVI starts from the EM fit, as inference.fit_svi asks
+            svi = fit_svi(model, demos, seed=args.seed)
+            summary.update(method="svi", initialised_by="em", log_likelihood=float(svi.log_likelihood),
+                           log_likelihood_per_step=float(svi.log_likelihood) / summary["num_steps"], svi_steps=len(svi.elbo))
+        summary["demonstrations"] = [demo.name for demo in demos]
+        extras = None if args.no_primitives else _lazy("robot.commands", "attach_primitives")(model, demos)
     save_model(model, out, summary, extras=extras, overwrite=args.force)
     print(f"fitted {n_phases} phases: log-likelihood {summary['log_likelihood']:.6g}; saved {out}")
     return 0
@@ -280,7 +357,8 @@ def _svi_fitter() -> Callable | None:
 
 def _select_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("demos", nargs="+", metavar="DEMO")
-    parser.add_argument("--max-phases", type=_positive, default=8)
+    parser.add_argument("--max-phases", type=_positive, default=None,
+                        help=f"largest K tried (default {DEFAULT_MAX_PHASES}, or fewer where the data support fewer)")
     parser.add_argument("--min-phases", type=_positive, default=1)
     parser.add_argument("--criterion", choices=("bic", "aic", "heldout"), default="bic")
     parser.add_argument("--count", choices=("model", "paper"), default="model", help="parameter count of BIC/AIC")
@@ -289,38 +367,43 @@ def _select_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300)
     parser.add_argument("--plot", metavar="FILE", help="write the criterion against K (png, pdf, svg, ...)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --plot")
     _model_option_arguments(parser)
     _add_bag_topics(parser)
 
 
 def run_select(args: argparse.Namespace) -> int:
     """Print the model-order table and the chosen K; plot it if asked."""
-    from phasemodels.selection import plot_selection, select_phases
+    from phasemodels.selection import max_supported_phases, plot_selection, select_phases
 
     plot = None
     if args.plot:
-        plot = _check_output(args.plot, force=True)
+        plot = _check_output(args.plot, args.force, args.demos)
         _check_figure_format(plot)
-    if args.min_phases > args.max_phases:
+    if args.max_phases is not None and args.min_phases > args.max_phases:
         raise UsageError(f"--min-phases {args.min_phases} is above --max-phases {args.max_phases}")
     options = _model_options(args)
-    demos = _load_demos(args.demos, args)
-    result = select_phases(
-        demos,
-        args.max_phases,
-        args.criterion,
-        args.transition_features,
-        args.restarts,
-        args.seed,
-        args.count,
-        min_phases=args.min_phases,
-        fit_options={"max_iter": args.max_iter},
-        **options,
-    )
+    demos = _load_fittable_demos(args.demos, args)
+    bound = max_supported_phases(demos, args.transition_features, **options)
+    max_phases = _check_phase_count(args.max_phases, "--max-phases", bound)
+    min_phases = _check_phase_count(args.min_phases, "--min-phases", bound)
+    with _numerical_failures(demos):
+        result = select_phases(
+            demos,
+            max(min_phases, max_phases),
+            args.criterion,
+            args.transition_features,
+            args.restarts,
+            args.seed,
+            args.count,
+            min_phases=min_phases,
+            fit_options={"max_iter": args.max_iter},
+            **options,
+        )
     print(result.table.to_string(index=False))
     print(f"chosen K = {result.best} (by {args.criterion})")
     if plot is not None:
-        _save_figure(plot_selection(result).figure, plot)
+        save_figure(plot_selection(result).figure, plot, overwrite=args.force)
     return 0
 
 
@@ -339,7 +422,7 @@ def run_segment(args: argparse.Namespace) -> int:
     """Write the phase posteriors, Viterbi path and online phase of one demonstration."""
     from phasemodels.modelfile import load_model
 
-    out = _check_output(args.out, args.force) if args.out else None
+    out = _check_output(args.out, args.force, [args.model, args.demo]) if args.out else None
     model, _ = load_model(args.model)
     (demo,) = _load_demos([args.demo], args)
     table = segmentation_table(model, demo)
@@ -367,11 +450,11 @@ def run_simulate(args: argparse.Namespace) -> int:
         from robot.sim import write_demonstrations
     except ImportError:
         raise UsageError("simulate is not available yet") from None
-    out = Path(args.out)
-    existing = [str(out / f"{args.task}_{i:03d}.csv") for i in range(args.demos) if (out / f"{args.task}_{i:03d}.csv").exists()]
-    if existing and not args.force:
-        raise UsageError(f"{existing[0]}: exists already; pass --force to replace it")
-    for path in write_demonstrations(args.task, args.demos, args.seed, out):
+    out = check_output_directory(args.out)
+    if out.is_dir():  # each file as any output; the directory is created when missing
+        for i in range(args.demos):
+            _check_output(out / f"{args.task}_{i:03d}.csv", args.force)
+    for path in write_demonstrations(args.task, args.demos, args.seed, out, overwrite=args.force):
         print(path)
     return 0
 

@@ -50,6 +50,7 @@ from phasemodels.orientation import (
 
 __all__ = [
     "DemonstrationFileError",
+    "check_magnitudes",
     "load_demonstration",
     "load_demonstrations",
     "save_demonstration",
@@ -60,6 +61,14 @@ FORMATS = (".csv", ".parquet")
 TIME_NAME = "time"
 PHASE_NAME = "phase"
 REQUIRED_NAMES = (TIME_NAME, *POSITION_NAMES, *FORCE_NAMES)
+# A column's spread must lie within these bounds for fitting (check_magnitudes): its
+# square, and sums of squares over millions of steps, stay finite and keep float64's
+# full precision (the smallest normal float64 is 2.2e-308).
+MAX_SPREAD = 1e150
+MIN_SPREAD = 1e-150
+# A spread below this fraction of the column's magnitude is rounding noise: float64
+# resolves about 2.2e-16 of a value, and standardising loses a few digits more.
+MIN_RELATIVE_SPREAD = 1e-12
 
 
 class DemonstrationFileError(ValueError):
@@ -151,6 +160,59 @@ def load_demonstrations(
     if reference is None and QUATERNION_NAMES[0] in first:
         reference = _first_quaternion(first)
     return [_demonstration(Path(path), table, reference) for path, table in zip(paths, tables)]
+
+
+def check_magnitudes(demos: Sequence[Demonstration]) -> None:
+    """Refuse demonstrations whose numbers a fit cannot standardise in float64.
+
+    Every state and wrench column of every demonstration (and its increments,
+    which the dynamics model) must have a spread (standard deviation) of at most
+    :data:`MAX_SPREAD` and, unless the column is exactly constant, at least
+    :data:`MIN_SPREAD` and :data:`MIN_RELATIVE_SPREAD` of its largest magnitude:
+    a cell of 1e300, or a file in units of 1e-300 m, fails here with the file and
+    column named instead of deep inside the fit.
+
+    Raises:
+        DemonstrationFileError: naming the demonstration (its file), the column and the problem.
+    """
+    for demo in demos:
+        for names, values in ((demo.state_names, demo.state), (demo.wrench_names, demo.wrench)):
+            for name, column in zip(names, values.T):
+                _check_column_magnitude(demo.name, name, column)
+
+
+def _check_column_magnitude(path: str, name: str, column: np.ndarray) -> None:
+    magnitude = float(np.max(np.abs(column)))
+    if magnitude == 0.0:
+        return
+    with np.errstate(over="ignore"):  # an overflowing difference is reported below
+        increments = np.diff(column)
+    spread = magnitude * float(np.std(column / magnitude))  # scaled first, so it cannot overflow
+    largest = int(np.argmax(np.abs(column)))
+    if spread > MAX_SPREAD or not np.isfinite(increments).all():
+        raise DemonstrationFileError(
+            path,
+            f"values too large to fit in float64 (spread {spread:.3g}, largest |value| {magnitude:.3g} "
+            f"at row {largest + 1}; at most {MAX_SPREAD:g}): check the units and outliers",
+            column=name,
+        )
+    if spread == 0.0:  # an exactly constant column carries no information and fits fine
+        return
+    if spread < MIN_SPREAD:
+        raise DemonstrationFileError(
+            path,
+            f"values too small to fit in float64 (spread {spread:.3g}; at least {MIN_SPREAD:g}): "
+            "check the units (metres, newtons, newton metres)",
+            column=name,
+        )
+    if spread < MIN_RELATIVE_SPREAD * magnitude:
+        raise DemonstrationFileError(
+            path,
+            f"spread {spread:.3g} is below what float64 resolves at magnitude {magnitude:.3g} "
+            f"(at least {MIN_RELATIVE_SPREAD:g} of it): the column is constant but for rounding; "
+            "subtract an offset or make it exactly constant",
+            column=name,
+        )
 
 
 def save_demonstration(

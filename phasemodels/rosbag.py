@@ -11,9 +11,12 @@ be in base-frame axes, as DESIGN.md section 4 asks of files (no tf lookup is don
 from __future__ import annotations
 
 import os
+import sqlite3
+import struct
 from collections.abc import Callable
 from pathlib import Path
 
+import apsw
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import ReaderError as Rosbag1ReaderError
@@ -50,7 +53,18 @@ POSE_MESSAGE_TYPES: dict[str, Callable] = {
     "geometry_msgs/msg/TransformStamped": _transform_stamped_values,
 }
 WRENCH_MESSAGE_TYPE = "geometry_msgs/msg/WrenchStamped"
-_READ_ERRORS = (AnyReaderError, Rosbag1ReaderError, Rosbag2ReaderError, OSError)
+# What the readers raise on a bag that is not one: their own errors, and what their parsers
+# raise on arbitrary bytes (a metadata.yaml that is not UTF-8 is a UnicodeDecodeError,
+# a truncated record a struct.error or an index past the end, a garbled length an
+# OverflowError or, when it is merely huge, a MemoryError, a damaged ROS 1 header one
+# of the reader's assertions, a damaged ROS 2 database an error of sqlite3 or of apsw
+# (the SQLite binding rosbags reads with), a garbled message definition a TypeError or
+# an AttributeError).
+_READ_ERRORS = (
+    AnyReaderError, Rosbag1ReaderError, Rosbag2ReaderError, OSError, ValueError, KeyError, IndexError,
+    EOFError, struct.error, ArithmeticError, MemoryError, AssertionError, TypeError, AttributeError,
+    sqlite3.Error, apsw.Error,
+)
 
 
 def load_rosbag(
@@ -97,8 +111,11 @@ def load_rosbag(
             wrench_stamps, wrench = _read_topic(
                 path, reader, wrench_topic, "wrench", {WRENCH_MESSAGE_TYPE: _wrench_stamped_values}
             )
+    except DemonstrationFileError:
+        raise
     except _READ_ERRORS as error:
-        raise DemonstrationFileError(path, f"cannot read the bag ({error})") from None
+        reason = " ".join(str(error).split()) or type(error).__name__
+        raise DemonstrationFileError(path, f"cannot read the bag ({reason})") from None
     _check_quaternion_norms(path, pose_topic, pose[:, 3:])
     time, kept, aligned_wrench = _align(path, pose_stamps, wrench_stamps, wrench, pose_topic, wrench_topic)
     quaternions = pose[kept, 3:]
@@ -169,7 +186,8 @@ def _stamp_text(stamp: int) -> str:
 
 
 def _check_quaternion_norms(path: Path, topic: str, quaternions: np.ndarray) -> None:
-    norms = np.linalg.norm(quaternions, axis=1)
+    with np.errstate(over="ignore"):  # a huge component has an infinite norm: reported below
+        norms = np.linalg.norm(quaternions, axis=1)
     off = np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE
     if off.any():
         index = int(np.argmax(off))

@@ -6,7 +6,8 @@ single demonstration in time for held-out scoring, and plots the criterion.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import os
+from typing import Any, NamedTuple, Sequence
 
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
@@ -73,6 +74,101 @@ def select_phases(
         split=split_demonstration_in_time,
         **(fit_options or {}),
     )
+
+
+class PhaseBound(NamedTuple):
+    """The most phases a set of demonstrations supports (:func:`max_supported_phases`).
+
+    Attributes:
+        phases: the largest K (at least 1: a single phase is always fitted).
+        reason: why ``phases + 1`` is too many, for an error message.
+    """
+
+    phases: int
+    reason: str
+
+
+# Bytes per float64 value, and how many (B, T, S, S) tensors an E-step holds at once:
+# the log transitions, the pair posteriors xi and one temporary of the same size.
+_FLOAT64_BYTES = 8
+_E_STEP_COPIES = 3
+# The transition M-step's Newton statistics (inference.softmax_regression): per-sample
+# curvatures over chunks of at most this many samples, two such tensors at a time.
+_NEWTON_CHUNK = 1 << 16
+_NEWTON_COPIES = 2
+
+
+def max_supported_phases(
+    demos: Sequence[Demonstration],
+    transition_features: str | FeatureFunction = "force",
+    memory_bytes: int | None = None,
+    **model_options: Any,
+) -> PhaseBound:
+    """The largest number of phases that ``demos`` can support, and why not one more.
+
+    K phases are too many when either
+
+    - the model has more free parameters than the demonstrations have observed values
+      (every step observes the state's increment, and with ``wrench_observation`` the
+      wrench too): on average a phase would have fewer values than parameters; or
+    - the E-step's ``(B, T, S, S)`` tensors and the transition M-step's Newton
+      statistics would need more than ``memory_bytes`` (default: this machine's
+      physical memory, when the system reports it).
+
+    Args:
+        demos: the demonstrations the model would be fitted to (one column layout).
+        transition_features, model_options: as for :class:`InputDrivenARHMM`.
+        memory_bytes: the memory available; ``None`` for the machine's physical memory.
+    """
+    first = demos[0]
+    steps = [demo.num_samples - 1 for demo in demos]
+    per_step = first.state_dim + (first.wrench_dim if model_options.get("wrench_observation") else 0)
+    observed = sum(steps) * per_step
+    memory = _physical_memory() if memory_bytes is None else memory_bytes
+
+    def too_many(n_phases: int) -> str | None:
+        model = InputDrivenARHMM(n_phases, transition_features, **model_options).build(first.state_names, first.wrench_names)
+        parameters = model.num_free_parameters()
+        if parameters > observed:
+            return (
+                f"{n_phases} phases have {parameters} free parameters, more than the {observed} values observed "
+                f"({sum(steps)} steps of {per_step})"
+            )
+        needed = _em_memory_bytes(model, len(demos), max(steps), sum(steps))
+        if memory is not None and needed > memory:
+            return (
+                f"{n_phases} phases need about {needed / 1e9:.3g} GB for the E-step's tensors, more than the "
+                f"{memory / 1e9:.3g} GB of memory"
+            )
+        return None
+
+    # Both limits grow with K: double until one is hit, then bisect.
+    low, high = 1, 2
+    while (reason := too_many(high)) is None:
+        low, high = high, 2 * high
+    while high - low > 1:
+        middle = (low + high) // 2
+        if (middle_reason := too_many(middle)) is None:
+            low = middle
+        else:
+            high, reason = middle, middle_reason
+    return PhaseBound(low, f"these demonstrations support at most {low} phases: {reason}")
+
+
+def _em_memory_bytes(model: InputDrivenARHMM, num_demos: int, max_steps: int, total_steps: int) -> int:
+    """Bytes of the largest tensors of one EM iteration of ``model`` (built) on this data."""
+    states, phases, features = model.num_hmm_states, model.n_phases, model.transitions.feature_dim
+    e_step = _E_STEP_COPIES * num_demos * max_steps * states**2
+    newton = _NEWTON_COPIES * phases * min(total_steps, _NEWTON_CHUNK) * phases**2 + 3 * phases * (phases * features) ** 2
+    return _FLOAT64_BYTES * (e_step + newton)
+
+
+def _physical_memory() -> int | None:
+    """This machine's physical memory in bytes, or ``None`` where the system does not say."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 def split_demonstration_in_time(

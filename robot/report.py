@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from phasemodels.files import write_atomically
 from robot.sequencer import RunLog
 
 __all__ = ["force_figure", "path_figure", "phase_figure", "write_summary"]
@@ -98,8 +99,13 @@ def write_summary(
     sides: Sequence[str],
     model_options: dict,
     seconds: float,
+    overwrite: bool = False,
 ) -> Path:
-    """A markdown summary: BIC table, segmentation accuracy, primitives, reproduction numbers."""
+    """A markdown summary: BIC table, segmentation accuracy, primitives, reproduction numbers.
+
+    Written through :func:`phasemodels.files.write_atomically`: without ``overwrite``
+    an existing ``path`` raises :class:`FileExistsError` and is left as it was.
+    """
     lines = ["# phasemodels demo: the simulated valley", ""]
     lines += [f"Model: `InputDrivenARHMM({num_phases}, {', '.join(f'{k}={v!r}' for k, v in model_options.items())})`.", ""]
     if table is not None:
@@ -122,9 +128,8 @@ def write_summary(
     if failures:
         lines += ["", "Runs that did not reach the goal: " + "; ".join(failures)]
     lines += ["", f"Whole demo: {seconds:.0f} s.", ""]
-    path = Path(path)
-    path.write_text("\n".join(lines))
-    return path
+    text = "\n".join(lines)
+    return write_atomically(path, lambda temporary: temporary.write_text(text), overwrite=overwrite)
 
 
 def _window_force(log: RunLog, ticks: int = 3) -> float:

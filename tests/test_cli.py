@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
@@ -207,3 +208,90 @@ def test_bad_model_file_gives_one_line_and_no_output(workspace, kind, tmp_path):
     result = phasemodels("segment", bad, paths[0], "--out", out, cwd=tmp_path)
     _assert_bad_input(result, str(bad), where)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
+
+
+# -- in this process: bounds, magnitudes, numerical failures, bags ------------------------
+
+
+@pytest.fixture(scope="module")
+def small_demos(tmp_path_factory):
+    """Two 120-sample demonstrations of a 2-phase model."""
+    directory = tmp_path_factory.mktemp("small")
+    return [str(path) for path in save_demonstrations(sample_demonstrations(reference_model(2), 2, 120, seed=0), directory)]
+
+
+def _main_fails(argv, capsys, *fragments):
+    """``phasemodels.cli.main(argv)`` exits 2 with one stderr line holding every fragment."""
+    from phasemodels.cli import main
+
+    status = main([str(word) for word in argv])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (status, err)
+    for fragment in fragments:
+        assert fragment in err, (fragment, err)
+    return err
+
+
+@pytest.mark.parametrize(
+    "arguments, option",
+    [(["fit", "--phases", 200], "--phases 200"), (["fit", "--phases", "auto", "--max-phases", 200], "--max-phases 200"),
+     (["select", "--max-phases", 200], "--max-phases 200"), (["select", "--min-phases", 150, "--max-phases", 200], "200")],
+    ids=["fit", "fit-auto", "select", "select-min"],
+)
+def test_phase_counts_beyond_what_the_data_support_are_refused(small_demos, tmp_path, capsys, arguments, option):
+    command, *options = arguments
+    out = ["--out", tmp_path / "model.safetensors"] if command == "fit" else []
+    # 238 steps of 3 values observed: 714 values; 11 phases have 777 free parameters.
+    _main_fails([command, *small_demos, *options, *out], capsys, option, "support at most 10 phases", "777 free parameters")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_phase_bound_counts_memory_too(small_demos):
+    from phasemodels.selection import max_supported_phases
+
+    demos = load_demonstrations(small_demos)
+    assert max_supported_phases(demos).phases == 10
+    bound = max_supported_phases(demos, memory_bytes=10**6)
+    assert bound.phases < 10 and "GB for the E-step's tensors" in bound.reason
+
+
+def test_numbers_a_fit_cannot_standardise_are_refused_before_fitting(small_demos, tmp_path, capsys):
+    frame = pd.read_csv(small_demos[0])
+    frame.loc[10, "x"] = 1e300
+    bad = tmp_path / "bad.csv"
+    frame.to_csv(bad, index=False)
+    _main_fails(["fit", small_demos[1], bad, "--phases", 1, "--out", tmp_path / "m.safetensors"], capsys,
+                f"{bad} (column 'x'): values too large")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]
+
+
+@pytest.mark.parametrize("failure", [torch.linalg.LinAlgError("linalg.cholesky: the input is not positive-definite"),
+                                     FloatingPointError("EM objective became nan at iteration 0")], ids=["linalg", "nan"])
+def test_numerical_failure_of_a_fit_is_one_line_naming_the_files(small_demos, tmp_path, capsys, monkeypatch, failure):
+    def fail(*args, **kwargs):
+        raise failure
+
+    monkeypatch.setattr(inference, "fit_em", fail)
+    _main_fails(["fit", *small_demos, "--phases", 1, "--out", tmp_path / "m.safetensors"], capsys,
+                ", ".join(small_demos), "fitting failed numerically", str(failure).split(":")[0], "--ridge")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_select_force_replaces_only_its_plot(small_demos, tmp_path, capsys):
+    from phasemodels.cli import main
+
+    plot = tmp_path / "bic.png"
+    plot.write_text("an old plot")
+    argv = ["select", *small_demos, "--max-phases", "1", "--restarts", "1", "--max-iter", "5", "--plot", str(plot)]
+    _main_fails(argv, capsys, f"{plot}: exists already")
+    assert plot.read_text() == "an old plot"
+    assert main(argv + ["--force"]) == 0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_garbage_bag_is_one_line_naming_it(tmp_path, capsys):
+    bag = tmp_path / "junk"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_bytes(bytes(range(128, 256)))
+    _main_fails(["fit", bag, "--pose-topic", "/pose", "--wrench-topic", "/ft", "--out", tmp_path / "m.safetensors"],
+                capsys, f"{bag}: cannot read the bag")

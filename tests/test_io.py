@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from phasemodels.demonstration import Demonstration
 from phasemodels.io import (
     DemonstrationFileError,
+    check_magnitudes,
     load_demonstration,
     load_demonstrations,
     save_demonstration,
@@ -389,3 +390,69 @@ def test_bad_orientation_reference_names_the_argument(tmp_path):
     write_csv(tmp_path / "demo.csv", good_columns())
     with pytest.raises(ValueError, match="orientation_reference"):
         load_demonstration(tmp_path / "demo.csv", orientation_reference=[0.0, 0.0, 0.0, 2.0])
+
+
+# ----------------------------------------------------------------------------- magnitudes for fitting
+
+
+def _valley_like(num_samples=200):
+    """Columns of a plausible demonstration: metres and newtons with noise."""
+    rng = np.random.default_rng(0)
+    time = np.arange(num_samples) * 0.01
+    columns = {"time": time, "x": 0.1 * time, "y": 0.02 * np.sin(time), "z": 0.1 - 0.05 * time}
+    columns.update(fx=rng.normal(0, 1, num_samples), fy=rng.normal(0, 1, num_samples), fz=5 + rng.normal(0, 1, num_samples))
+    return columns
+
+
+def _one_cell(name, value):
+    def edit(columns):
+        columns[name][10] = value
+    return edit
+
+
+def _scaled(names, factor):
+    def edit(columns):
+        for name in names:
+            columns[name] = columns[name] * factor
+    return edit
+
+
+def _rounding_noise(columns):
+    columns["z"] = 0.1 + np.random.default_rng(1).normal(0, 1e-17, len(columns["z"]))
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+@pytest.mark.parametrize(
+    "edit, column, words",
+    [
+        (_one_cell("x", 1e300), "x", "values too large"),
+        (_one_cell("fx", 1.7e308), "fx", "values too large"),
+        (_one_cell("fz", -1.7e308), "fz", "values too large"),
+        (_scaled(("x", "y", "z"), 1e-300), "x", "values too small"),
+        (_rounding_noise, "z", "below what float64 resolves"),
+    ],
+    ids=["1e300-in-x", "1.7e308-in-fx", "-1.7e308-in-fz", "units-of-1e-300-m", "rounding-noise-only"],
+)
+def test_magnitudes_a_fit_cannot_standardise_name_file_and_column(tmp_path, fmt, edit, column, words):
+    columns = _valley_like()
+    edit(columns)
+    path = tmp_path / f"demo.{fmt}"
+    frame = pd.DataFrame(columns)
+    if fmt == "csv":
+        frame.to_csv(path, index=False)
+    else:
+        frame.to_parquet(path, index=False)
+    demos = load_demonstrations([path])  # the file itself is readable
+    with pytest.raises(DemonstrationFileError) as caught:
+        check_magnitudes(demos)
+    assert caught.value.path == str(path) and caught.value.column == column, str(caught.value)
+    assert words in str(caught.value)
+
+
+def test_ordinary_and_exactly_constant_columns_pass_the_magnitude_check(tmp_path):
+    columns = _valley_like()
+    columns["y"] = np.zeros_like(columns["y"])  # a planar task: y never moves
+    columns["fy"] = np.full_like(columns["fy"], 3.0)
+    path = tmp_path / "demo.csv"
+    pd.DataFrame(columns).to_csv(path, index=False)
+    check_magnitudes(load_demonstrations([path]))

@@ -281,3 +281,39 @@ def test_unreadable_bag_is_named(tmp_path, make_path, words):
         load_rosbag(path, "/tool_pose", "/ft_sensor")
     assert str(caught.value).startswith(str(path))
     assert caught.value.__cause__ is None
+
+
+def _storage_file(path: Path) -> Path:
+    """The file of a bag holding its messages (a ROS 2 bag directory's .db3 or .mcap)."""
+    return path if path.is_file() else next(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+@pytest.mark.parametrize("damage", ["truncated-10%", "truncated-50%", "truncated-90%", "scrambled-middle"])
+def test_damaged_bag_reads_or_names_the_file(tmp_path, flavour, damage):
+    """Hostile bytes in a real bag: either a demonstration or one DemonstrationFileError naming the bag."""
+    path = write_demo_bag(tmp_path, flavour)
+    storage = _storage_file(path)
+    data = bytearray(storage.read_bytes())
+    if damage.startswith("truncated"):
+        data = data[: len(data) * int(damage.split("-")[1].rstrip("%")) // 100]
+    else:
+        middle = len(data) // 2
+        data[middle : middle + 256] = np.random.default_rng(0).integers(0, 256, 256, dtype=np.uint8).tobytes()
+    storage.write_bytes(bytes(data))
+    try:
+        demo = load_rosbag(path, "/tool_pose", "/ft_sensor")
+    except DemonstrationFileError as error:
+        assert str(error).startswith(str(path)) and error.__cause__ is None, error
+        assert "\n" not in str(error)
+    else:
+        assert demo.num_samples >= 3
+
+
+@pytest.mark.parametrize("content", [b"\x80\x81\xfe garbage", b"rosbag2_bagfile_information: [unclosed", b""],
+                         ids=["not-utf-8", "bad-yaml", "empty"])
+def test_bag_directory_with_garbage_metadata_is_named(tmp_path, content):
+    (tmp_path / "metadata.yaml").write_bytes(content)
+    with pytest.raises(DemonstrationFileError, match="cannot read the bag") as caught:
+        load_rosbag(tmp_path, "/tool_pose", "/ft_sensor")
+    assert str(caught.value).startswith(str(tmp_path))

@@ -401,12 +401,15 @@ def _simulate(scene: Scene, plans: Sequence[Plan], options: DemonstratorOptions)
     }
 
 
-def write_demonstrations(task: str, num_demos: int, seed: int, out_dir, **options) -> list[Path]:
+def write_demonstrations(task: str, num_demos: int, seed: int, out_dir, overwrite: bool = False, **options) -> list[Path]:
     """Simulate demonstrations and write them as ``out_dir/{task}_{i:03d}.csv``.
 
     Uses :func:`phasemodels.io.save_demonstrations` (columns ``time, x, y, z,
-    [qx, qy, qz, qw], fx, fy, fz, [tx, ty, tz], phase``, full float precision);
-    existing files are replaced. Returns the written paths.
+    [qx, qy, qz, qw], fx, fy, fz, [tx, ty, tz], phase``, full float precision),
+    which writes every file through :func:`phasemodels.files.write_atomically`:
+    without ``overwrite`` an existing file (also one that another process creates
+    meanwhile) raises :class:`FileExistsError` and is left as it was. Returns the
+    written paths.
     """
     demos = simulate_demonstrations(task, num_demos, seed, **options)
-    return save_demonstrations(demos, Path(out_dir), stem=task, fmt="csv", overwrite=True)
+    return save_demonstrations(demos, Path(out_dir), stem=task, fmt="csv", overwrite=overwrite)
