@@ -2,7 +2,7 @@
 
 The tensors are the model's ``state_dict`` (plus optional tensors named
 ``extras.<name>``); the safetensors metadata holds ``format``
-(``"phasemodels-model"``), ``format_version`` and ``header``, a JSON object::
+(``"phasemodels-model"``), ``format_version``, ``checksum`` and ``header``, a JSON object::
 
     {"format": "phasemodels-model", "format_version": 1,
      "n_phases": 3, "transition_features": "force", "custom_features": false,
@@ -19,10 +19,45 @@ Loading never unpickles: safetensors holds raw numbers only, and the header is
 JSON. A model with a custom (callable) transition feature function stores the
 function's name; loading it needs the same callable passed as
 ``transition_features=``.
+
+``checksum`` is ``"sha256:<hex>"``, the SHA-256 of every tensor's name, dtype,
+shape and bytes in sorted name order (:func:`tensor_checksum`); loading verifies
+it, so a damaged file (a flipped bit in a parameter) is refused. Files written
+before the checksum existed have no entry and load without that check.
+
+A file is refused (:class:`ModelFileError`, one line naming the file and the
+entry or tensor) unless it describes a model, checked in this order and before
+anything the header describes is allocated:
+
+- its size: the safetensors header's length (the file's first 8 bytes) is at
+  most :data:`MAX_HEADER_BYTES` and within the file, and the JSON header is
+  nested at most :data:`MAX_JSON_DEPTH` deep;
+- its header: every entry of the right type, every hyperparameter and option in
+  its range (``l2 >= 0``, ``ridge > 0``, ``covariance_floor > 0``, ``n_phases``,
+  ``min_duration`` and ``dynamics_order`` within :data:`MAX_PHASES`,
+  :data:`MAX_MIN_DURATION` and :data:`MAX_DYNAMICS_ORDER`, ``wrench_dof > 0``,
+  ``wrench_min_std >= 0``);
+- its tensors' names, shapes and dtypes against those of the model the header
+  describes, built first on torch's ``meta`` device (which allocates nothing),
+  so the model that is then built is exactly as large as the file's tensors;
+- the checksum;
+- its parameters as a model: finite and within ``sqrt`` of the dtype's largest
+  number; covariance factors (``scale_tril``, ``bound_tril``) lower triangular
+  with a diagonal above a floor (:func:`covariance_factor_floor`); covariance
+  floors (``prior_scale``) symmetric positive semi-definite; prior precisions
+  non-negative; log-probability vectors (``log_*``) normalised; the transition
+  mask leaving every phase a successor (every phase can start: the initial
+  distribution is a softmax over all of them), and every structural mask
+  (``allowed``, the mirror's flips) the one the header's options imply.
+
+The JSON extras and ``extras.*`` tensors are left as they are: their readers
+(the impedance primitives of :mod:`robot`) validate them.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import math
 import os
@@ -44,9 +79,13 @@ from .model import InputDrivenARHMM
 FORMAT = "phasemodels-model"
 FORMAT_VERSION = 1
 EXTRAS_PREFIX = "extras."
+CHECKSUM_PREFIX = "sha256:"
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 SAFETENSORS_DTYPES = {torch.float64: "F64", torch.float32: "F32", torch.bool: "BOOL", torch.int64: "I64", torch.int32: "I32"}
-HYPERPARAMETERS = ("l2", "ridge", "covariance_floor")
+# Hyperparameters and the bound each must be above (``l2`` may be 0: no prior on the
+# transition weights; ``ridge`` and ``covariance_floor`` scale priors that keep the M-step's
+# matrices invertible, so they must be positive).
+HYPERPARAMETERS = {"l2": (0.0, True), "ridge": (0.0, False), "covariance_floor": (0.0, False)}
 # Constructor options that shape the model (stored when the model has them; those in
 # OPTIONAL_DEFAULTS only when they differ from their default, so that older readers read
 # files of models that do not use them).
@@ -61,21 +100,54 @@ STRUCTURE_OPTIONS = {
     "dynamics_order": (int,),
 }
 OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "wrench_dof": None, "min_duration": 1, "sticking": False, "dynamics_order": 1}
+MIRROR_AXES = ("x", "y", "z")
+# Sizes a model file may describe. The safetensors header of a model is a few kilobytes (its
+# JSON extras, the impedance primitives, a few more); 16 MiB bounds what is read before the
+# file's own tensors are checked, and a header nests a few levels. The phases, coordinates and
+# dynamics order are bounded by the file's tensors, whose shapes must be the model's: these
+# bounds are for sanity (contact tasks have a handful of phases, a pose and a wrench 6 or 7
+# coordinates each, a phase's dynamics look back two or three samples). No tensor has the
+# minimum phase duration's size, but inference expands every phase into that many states:
+# 10,000 samples are 10 s at the 1 kHz of FRI, longer than any phase a demonstration shows.
+MAX_HEADER_BYTES = 16 * 2**20
+MAX_JSON_DEPTH = 32
+MAX_PHASES = 1000
+MAX_COORDINATES = 256
+MAX_DYNAMICS_ORDER = 32
+MAX_MIN_DURATION = 10_000
+# The smallest variance of a fitted covariance, relative to its covariance floor Psi (the
+# component's ``prior_scale``, ``covariance_floor`` times the data's variance): every M-step
+# gives (scatter + Psi) / W >= Psi / W (:mod:`inference.regression`; the Student t's and the
+# rest covariance's too), W the weight of the class's training steps, so its factor's
+# diagonal (square roots of conditional variances, each at least the covariance's smallest
+# eigenvalue) is at least sqrt(lambda_min(Psi) / W). 2^64 bounds W with a margin of 2^24 over
+# 2^40 steps (35 years at 1 kHz), for the rest covariance's clamp to its bound (sticking) and
+# for variational fits; fitted phases lie near 10^4 Psi, a class without steps at Psi / 2. A
+# factor below the floor puts a step of the data's own spread more than 2^32 /
+# sqrt(covariance_floor) standard deviations away: a density with no meaning.
+RELATIVE_VARIANCE_FLOOR = 2.0**-64
+# Every density multiplies a parameter by data or by another parameter: magnitudes up to
+# sqrt(largest finite number) keep those products finite.
+LARGEST_PARAMETER = {dtype: math.sqrt(torch.finfo(dtype).max) for dtype in DTYPES.values()}
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "fit_summary", "load_model", "save_model"]
+__all__ = [
+    "FORMAT", "FORMAT_VERSION", "ModelFileError", "ModelHeader", "covariance_factor_floor", "fit_summary", "load_model",
+    "save_model", "tensor_checksum",
+]
 
 
 class ModelFileError(ValueError):
-    """A model file that cannot be written or read; the message starts with the path.
+    """A model file that cannot be written or read; the message is one line and starts with the path.
 
     Attributes:
         path: the file.
-        problem: the description without the path.
+        problem: the description without the path, its whitespace (also any newline of a
+            library's message it quotes) collapsed to single spaces.
     """
 
     def __init__(self, path: str | os.PathLike, problem: str) -> None:
-        self.path, self.problem = str(path), problem
-        super().__init__(f"{self.path}: {problem}")
+        self.path, self.problem = str(path), " ".join(problem.split())
+        super().__init__(f"{self.path}: {self.problem}")
 
 
 @dataclass(frozen=True)
@@ -129,6 +201,40 @@ def fit_summary(result: EMResult, restarts: int, method: str = "em", **more: Any
     return summary
 
 
+def tensor_checksum(tensors: Mapping[str, torch.Tensor]) -> str:
+    """``"sha256:<hex>"`` of the tensors' names, dtypes, shapes and bytes, in sorted name order.
+
+    Each tensor adds a JSON record ``[name, dtype, shape, number of bytes]`` and a newline,
+    then its bytes in memory order (little endian, as safetensors stores them), so no two
+    different sets of tensors hash the same bytes.
+    """
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        value = tensors[name].detach().cpu().contiguous()
+        data = value.reshape(-1).view(torch.uint8).numpy()
+        record = [name, str(value.dtype).removeprefix("torch."), list(value.shape), int(data.nbytes)]
+        digest.update(json.dumps(record).encode() + b"\n")
+        digest.update(data.tobytes())
+    return CHECKSUM_PREFIX + digest.hexdigest()
+
+
+def covariance_factor_floor(dtype: torch.dtype, prior_scale: torch.Tensor | None = None) -> float:
+    """The smallest diagonal entry a covariance factor of a model may have.
+
+    The larger of two floors. In the model's own scale: ``sqrt(lambda_min(prior_scale) *``
+    :data:`RELATIVE_VARIANCE_FLOOR` ``)``, from the component's covariance floor (zero before a
+    fit sets it). In any scale: ``tiny ** (1/4)`` of the dtype, which keeps the squared
+    whitened residual ``(r / L_ii) ** 2`` of the log-density finite for every residual ``r``
+    up to ``tiny ** (1/4) * sqrt(max)`` (10^77 in float64, 10^10 in float32) and its
+    ``-log L_ii`` term finite.
+    """
+    absolute = torch.finfo(dtype).tiny ** 0.25
+    if prior_scale is None or prior_scale.numel() == 0:
+        return absolute
+    smallest = float(torch.linalg.eigvalsh(prior_scale.to(torch.float64)).min().clamp_min(0.0))
+    return max(absolute, math.sqrt(smallest * RELATIVE_VARIANCE_FLOOR))
+
+
 def save_model(
     model: InputDrivenARHMM,
     path: str | os.PathLike,
@@ -146,8 +252,10 @@ def save_model(
         overwrite: replace an existing file.
         extra_tensors: arrays stored as tensors ``extras.<name>``.
 
-    The file is written beside the target and renamed into place, so a failure
-    leaves nothing behind. Raises :class:`ModelFileError` naming the file.
+    The file is written beside the target and put in place (:func:`~phasemodels.files.write_atomically`:
+    exclusive creation without ``overwrite``, the user's umask), so a failure leaves nothing
+    behind; its metadata holds the tensors' :func:`tensor_checksum`. Raises
+    :class:`ModelFileError` naming the file.
     """
     path = Path(path)
     if not model.is_built:
@@ -188,7 +296,9 @@ def save_model(
         text = json.dumps(header, allow_nan=False)
     except (TypeError, ValueError) as error:
         raise ModelFileError(path, f"the fit summary or extras are not plain JSON ({error})") from None
-    metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "header": text}
+    metadata = {
+        "format": FORMAT, "format_version": str(FORMAT_VERSION), "checksum": tensor_checksum(tensors), "header": text,
+    }
     write_atomically(path, lambda temporary: save_file(tensors, str(temporary), metadata=metadata), overwrite=overwrite)
     return path
 
@@ -204,27 +314,38 @@ def load_model(
             (its name must match the stored name; built-in names need nothing).
 
     Raises:
-        ModelFileError: the file is missing, not a safetensors file, truncated, of
-            another format or an unknown format version, or its tensors do not
-            match (names, shapes, dtypes, finiteness) what its header describes.
+        ModelFileError: the file is missing, not a safetensors file, truncated, larger
+            than a model file's header may describe, of another format or an unknown
+            format version, damaged (its checksum does not match), or not a model: a
+            header entry out of its range, tensors that do not match (names, shapes,
+            dtypes) what its header describes, or parameters that are not a model's
+            (see the module docstring). The message is one line naming the file and the
+            entry or tensor.
     """
     path = Path(path)
     if not path.is_file():
         raise ModelFileError(path, "model file does not exist" if not path.exists() else "is not a file")
+    _check_header_length(path)
     try:
         with safe_open(str(path), framework="pt") as handle:
             metadata = handle.metadata() or {}
             header = _read_header(path, metadata)
-            shapes = {name: (tuple(handle.get_slice(name).get_shape()), handle.get_slice(name).get_dtype()) for name in handle.keys()}
-            model = _empty_model(path, header, transition_features)
-            _check_tensors(path, model, header, shapes)
-            tensors = {name: handle.get_tensor(name) for name in shapes}
+            slices = {name: handle.get_slice(name) for name in handle.keys()}
+            found = {name: (tuple(piece.get_shape()), piece.get_dtype()) for name, piece in slices.items()}
+            _check_tensors(path, _empty_model(path, header, transition_features, torch.device("meta")), header, found)
+            tensors = {name: handle.get_tensor(name) for name in found}
     except SafetensorError as error:
         raise ModelFileError(path, f"is not a readable safetensors model file ({error})") from None
-    for name, value in tensors.items():
-        if not name.startswith(EXTRAS_PREFIX) and value.is_floating_point() and not torch.isfinite(value).all():
-            raise ModelFileError(path, f"tensor {name!r} holds non-finite values")
-    model.load_state_dict({name: value for name, value in tensors.items() if not name.startswith(EXTRAS_PREFIX)})
+    _check_checksum(path, metadata, tensors)
+    parameters = {name: value for name, value in tensors.items() if not name.startswith(EXTRAS_PREFIX)}
+    _check_parameters(path, parameters)
+    model = _empty_model(path, header, transition_features)
+    for name, value in model.state_dict().items():  # the masks the header's options imply
+        if value.dtype == torch.bool and not torch.equal(parameters[name], value.cpu()):
+            raise ModelFileError(
+                path, f"tensor {name!r} is not the mask the header's options imply ({_options_text(header)})"
+            )
+    model.load_state_dict(parameters)
     extra = {name.removeprefix(EXTRAS_PREFIX): value for name, value in tensors.items() if name.startswith(EXTRAS_PREFIX)}
     return model, ModelHeader(
         path=str(path),
@@ -244,8 +365,53 @@ def load_model(
     )
 
 
+def _check_header_length(path: Path) -> None:
+    """Refuse a file whose safetensors header (its length in the first 8 bytes, little endian)
+    is longer than :data:`MAX_HEADER_BYTES` or than the file, before anything reads it."""
+    unreadable = "is not a readable safetensors model file"
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as file:
+            prefix = file.read(8)
+    except OSError as error:
+        raise ModelFileError(path, f"cannot be read ({error.strerror or error})") from None
+    if len(prefix) < 8:
+        raise ModelFileError(path, f"{unreadable} ({size} bytes, shorter than the 8-byte length of a safetensors header)")
+    length = int.from_bytes(prefix, "little")
+    if length > MAX_HEADER_BYTES:
+        raise ModelFileError(
+            path, f"{unreadable} (its header would be {length} bytes, more than the {MAX_HEADER_BYTES} a model file's may have)"
+        )
+    if 8 + length > size:
+        raise ModelFileError(
+            path, f"{unreadable} (its header would be {length} bytes, but the file has {size - 8} after its length)"
+        )
+
+
+def _parse_json(path: Path, text: str) -> Any:
+    """The JSON header ``text``, nested at most :data:`MAX_JSON_DEPTH` deep."""
+    problem = f"the header is nested deeper than the {MAX_JSON_DEPTH} levels a model header may have"
+    try:
+        value = json.loads(text)
+    except RecursionError:
+        raise ModelFileError(path, problem) from None
+    except ValueError as error:  # JSONDecodeError, and integers of more digits than Python converts
+        raise ModelFileError(path, f"the header is not valid JSON ({error})") from None
+    level = [value]  # breadth first: the values nested as deep as the loop has gone
+    for _ in range(MAX_JSON_DEPTH):
+        level = [item for node in level if isinstance(node, (dict, list)) for item in _children(node)]
+    if any(isinstance(node, (dict, list)) for node in level):
+        raise ModelFileError(path, problem)
+    return value
+
+
+def _children(node: dict | list) -> Any:
+    """The values in a JSON object or array."""
+    return node.values() if isinstance(node, dict) else node
+
+
 def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
-    """The validated JSON header of a file's safetensors metadata."""
+    """The validated JSON header of a file's safetensors metadata: types and ranges of every entry."""
     if metadata.get("format") != FORMAT:
         found = f"format {metadata['format']!r}" if "format" in metadata else "no format entry"
         raise ModelFileError(path, f"is not a phasemodels model file ({found} in its metadata; expected {FORMAT!r})")
@@ -256,10 +422,7 @@ def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
             f"has model format version {version!r}, which this phasemodels cannot read "
             f"(it reads version {FORMAT_VERSION}); upgrade phasemodels or re-save the model",
         )
-    try:
-        header = json.loads(metadata.get("header", ""))
-    except json.JSONDecodeError as error:
-        raise ModelFileError(path, f"the header is not valid JSON ({error})") from None
+    header = _parse_json(path, metadata.get("header", ""))
     if not isinstance(header, dict):
         raise ModelFileError(path, "the header is not a JSON object")
     expected_types = {
@@ -282,30 +445,67 @@ def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
             raise ModelFileError(path, f"the header has no {name!r} entry")
         value = header[name]
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise ModelFileError(path, f"the header's {name!r} is {value!r}, expected a {kind.__name__}")
+            raise ModelFileError(path, f"the header's {name!r} is {_short(value)}, expected a {kind.__name__}")
     if header["format_version"] != FORMAT_VERSION:
         raise ModelFileError(path, f"the header's format_version {header['format_version']} contradicts the metadata's")
-    if header["n_phases"] < 1:
-        raise ModelFileError(path, f"the header's n_phases is {header['n_phases']}; it must be at least 1")
+    if not 1 <= header["n_phases"] <= MAX_PHASES:
+        raise ModelFileError(
+            path, f"the header's n_phases is {_short(header['n_phases'])}; it must be from 1 to {MAX_PHASES}"
+        )
     for name in ("state_names", "wrench_names", "feature_names", "extra_tensors"):
         if not all(isinstance(item, str) for item in header[name]):
             raise ModelFileError(path, f"the header's {name!r} must be a list of strings")
+    for name in ("state_names", "wrench_names"):
+        names = header[name]
+        if not 1 <= len(names) <= MAX_COORDINATES or len(set(names)) != len(names) or not all(names):
+            raise ModelFileError(
+                path, f"the header's {name!r} is {_short(names)}; it must be 1 to {MAX_COORDINATES} distinct non-empty names"
+            )
     if header["dtype"] not in DTYPES:
-        raise ModelFileError(path, f"the header's dtype {header['dtype']!r} is not one of {sorted(DTYPES)}")
-    for name in HYPERPARAMETERS:
-        value = header["hyperparameters"].get(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ModelFileError(path, f"the header's hyperparameter {name!r} is {value!r}, expected a finite number")
-    for name, value in header["options"].items():
-        if name not in STRUCTURE_OPTIONS or not isinstance(value, STRUCTURE_OPTIONS[name]) or (
-            isinstance(value, bool) and bool not in STRUCTURE_OPTIONS[name]
-        ):
-            raise ModelFileError(path, f"the header's option {name!r} = {value!r} is not a known model option")
+        raise ModelFileError(path, f"the header's dtype {_short(header['dtype'])} is not one of {sorted(DTYPES)}")
+    _check_hyperparameters(path, header["hyperparameters"])
+    _check_options(path, header["options"])
     return header
 
 
-def _empty_model(path: Path, header: dict[str, Any], transition_features: FeatureFunction | None) -> InputDrivenARHMM:
-    """A built model with the header's layout, ready for the file's tensors."""
+def _check_hyperparameters(path: Path, hyperparameters: Mapping[str, Any]) -> None:
+    """Every hyperparameter present, a finite number above its bound, and no other entry."""
+    unknown = sorted(set(hyperparameters) - set(HYPERPARAMETERS))
+    if unknown:
+        raise ModelFileError(path, f"the header's hyperparameters {_short(unknown)} are not known hyperparameters")
+    for name, (bound, inclusive) in HYPERPARAMETERS.items():
+        value = hyperparameters.get(name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ModelFileError(path, f"the header's hyperparameter {name!r} is {_short(value)}, expected a finite number")
+        if not (value >= bound if inclusive else value > bound):
+            kind = "non-negative" if inclusive else "positive"
+            raise ModelFileError(path, f"the header's hyperparameter {name!r} is {value!r}; it must be {kind}")
+
+
+def _check_options(path: Path, options: Mapping[str, Any]) -> None:
+    """Every option known, of its type and in its range (combinations are the model constructor's to refuse)."""
+    for name, value in options.items():
+        if name not in STRUCTURE_OPTIONS or not isinstance(value, STRUCTURE_OPTIONS[name]) or (
+            isinstance(value, bool) and bool not in STRUCTURE_OPTIONS[name]
+        ):
+            raise ModelFileError(path, f"the header's option {_short(name)} = {_short(value)} is not a known model option")
+    ranges = {
+        "wrench_min_std": (lambda v: math.isfinite(v) and v >= 0, "a finite non-negative number"),
+        "wrench_dof": (lambda v: v is None or (math.isfinite(v) and v > 0), "null or a finite positive number"),
+        "mirror": (lambda v: v is None or v in MIRROR_AXES, f"null or one of {list(MIRROR_AXES)}"),
+        "min_duration": (lambda v: 1 <= v <= MAX_MIN_DURATION, f"an integer from 1 to {MAX_MIN_DURATION}"),
+        "dynamics_order": (lambda v: 1 <= v <= MAX_DYNAMICS_ORDER, f"an integer from 1 to {MAX_DYNAMICS_ORDER}"),
+    }
+    for name, (accept, expected) in ranges.items():
+        if name in options and not accept(options[name]):
+            raise ModelFileError(path, f"the header's option {name!r} is {_short(options[name])}; it must be {expected}")
+
+
+def _empty_model(
+    path: Path, header: dict[str, Any], transition_features: FeatureFunction | None, device: torch.device | None = None
+) -> InputDrivenARHMM:
+    """A built model with the header's layout, ready for the file's tensors (on ``device``:
+    ``meta`` gives the tensors' shapes and dtypes without allocating them)."""
     name = header["transition_features"]
     if header["custom_features"]:
         if transition_features is None:
@@ -317,19 +517,23 @@ def _empty_model(path: Path, header: dict[str, Any], transition_features: Featur
             raise ModelFileError(path, f"was fitted with transition features {name!r}, not {features.name!r}")
     else:
         if name not in BUILTIN:
-            raise ModelFileError(path, f"unknown transition features {name!r}; choose one of {sorted(BUILTIN)}")
+            raise ModelFileError(path, f"unknown transition features {_short(name)}; choose one of {sorted(BUILTIN)}")
         if transition_features is not None:
             raise ModelFileError(path, f"uses the built-in transition features {name!r}; do not pass transition_features=")
         features = BUILTIN[name]
     hyper = {key: float(header["hyperparameters"][key]) for key in HYPERPARAMETERS}
     try:
-        model = InputDrivenARHMM(header["n_phases"], features, dtype=DTYPES[header["dtype"]], **hyper, **header["options"])
-        model.build(header["state_names"], header["wrench_names"], feature_dim=len(header["feature_names"]))
+        with torch.device(device) if device is not None else contextlib.nullcontext():
+            dtype = DTYPES[header["dtype"]]
+            model = InputDrivenARHMM(header["n_phases"], features, dtype=dtype, **hyper, **header["options"])
+            model.build(header["state_names"], header["wrench_names"], feature_dim=len(header["feature_names"]))
         names = model.feature_names
     except (ValueError, TypeError, RuntimeError) as error:
         raise ModelFileError(path, f"the header does not describe a valid model ({error})") from None
     if list(names) != header["feature_names"]:
-        raise ModelFileError(path, f"the header's feature_names {header['feature_names']} do not match the features' {names}")
+        raise ModelFileError(
+            path, f"the header's feature_names {_short(header['feature_names'])} do not match the features' {_short(names)}"
+        )
     return model
 
 
@@ -346,6 +550,118 @@ def _check_tensors(path: Path, model: InputDrivenARHMM, header: dict[str, Any], 
     extras = sorted(name for name in found if name.startswith(EXTRAS_PREFIX))
     unexpected = sorted(name for name in found if name not in expected and not name.startswith(EXTRAS_PREFIX))
     if unexpected:
-        raise ModelFileError(path, f"unexpected tensors {unexpected} (not part of a {header['n_phases']}-phase model)")
+        raise ModelFileError(
+            path, f"unexpected tensors {_short(unexpected)} (not part of a {header['n_phases']}-phase model)"
+        )
     if extras != sorted(header["extra_tensors"]):
-        raise ModelFileError(path, f"extra tensors {extras} do not match the header's list {sorted(header['extra_tensors'])}")
+        raise ModelFileError(
+            path, f"extra tensors {_short(extras)} do not match the header's list {_short(sorted(header['extra_tensors']))}"
+        )
+
+
+def _check_checksum(path: Path, metadata: Mapping[str, str], tensors: Mapping[str, torch.Tensor]) -> None:
+    """The tensors against the metadata's checksum (files without one, written before it existed, pass)."""
+    stored = metadata.get("checksum")
+    if stored is None:
+        return
+    if not (stored.startswith(CHECKSUM_PREFIX) and len(stored) == len(CHECKSUM_PREFIX) + 64):
+        raise ModelFileError(
+            path, f"the metadata's checksum {_short(stored)} is not a {CHECKSUM_PREFIX}<64 hex digits> checksum"
+        )
+    if tensor_checksum(tensors) != stored:
+        raise ModelFileError(path, "tensor data do not match the file's checksum (the file is damaged)")
+
+
+def _check_parameters(path: Path, parameters: Mapping[str, torch.Tensor]) -> None:
+    """The values of a model's tensors (names, shapes and dtypes already checked), each kind by its name."""
+    for name, value in parameters.items():
+        if value.is_floating_point():
+            if not torch.isfinite(value).all():
+                raise ModelFileError(path, f"tensor {name!r} holds non-finite values")
+            largest = LARGEST_PARAMETER[value.dtype]
+            index = _first(value.abs() > largest)
+            if index is not None:
+                raise ModelFileError(
+                    path, f"tensor {name!r} holds {_entry(value, index)}, beyond {largest:.3g}: its densities would overflow"
+                )
+    leaves = {name: name.rsplit(".", 1)[-1] for name in parameters}
+    for name, leaf in leaves.items():  # the covariance floors first: the factors' floors derive from them
+        if leaf == "prior_scale":
+            _check_prior_scale(path, name, parameters[name])
+    for name, leaf in leaves.items():
+        value = parameters[name]
+        if leaf in ("scale_tril", "bound_tril"):
+            _check_covariance_factor(path, name, value, parameters.get(name.removesuffix(leaf) + "prior_scale"))
+        elif leaf == "prior_precision" and (index := _first(value < 0)) is not None:
+            raise ModelFileError(path, f"tensor {name!r} holds {_entry(value, index)}; a prior precision must be non-negative")
+        elif leaf.startswith("log_"):
+            _check_log_probabilities(path, name, value)
+        elif leaf == "allowed" and (index := _first(~value.any(-1))) is not None:
+            raise ModelFileError(path, f"tensor {name!r} allows phase {index[0]} no successor, not even itself: a dead end")
+
+
+def _check_prior_scale(path: Path, name: str, value: torch.Tensor) -> None:
+    """A covariance floor: a symmetric positive semi-definite matrix (zero before a fit sets it)."""
+    if not torch.equal(value, value.transpose(-1, -2)):
+        raise ModelFileError(path, f"tensor {name!r} is not symmetric; a covariance floor must be")
+    values = torch.linalg.eigvalsh(value.to(torch.float64))
+    # A positive semi-definite matrix rounded to its dtype, and eigvalsh's backward error, can
+    # show eigenvalues down to about -(dim eps) times the largest.
+    tolerance = value.shape[-1] * torch.finfo(value.dtype).eps * float(values.abs().max())
+    if float(values.min()) < -tolerance:
+        raise ModelFileError(
+            path, f"tensor {name!r} has eigenvalue {float(values.min()):.3g}; a covariance floor must be positive semi-definite"
+        )
+
+
+def _check_covariance_factor(path: Path, name: str, value: torch.Tensor, prior_scale: torch.Tensor | None) -> None:
+    """A Cholesky factor: exact zeros above the diagonal, a diagonal above :func:`covariance_factor_floor`."""
+    index = _first(torch.triu(value, 1) != 0)
+    if index is not None:
+        raise ModelFileError(path, f"tensor {name!r} is not lower triangular: its {_entry(value, index)} lies above the diagonal")
+    floor = covariance_factor_floor(value.dtype, prior_scale)
+    diagonal = torch.diagonal(value, dim1=-2, dim2=-1)
+    index = _first(diagonal < floor)
+    if index is not None:
+        raise ModelFileError(
+            path,
+            f"tensor {name!r} has diagonal {_entry(value, (*index, index[-1]))}; a covariance factor's diagonal must be at "
+            f"least {floor:.3g} for a finite, meaningful log-density (the floor of this model's scale)",
+        )
+
+
+def _check_log_probabilities(path: Path, name: str, value: torch.Tensor) -> None:
+    """Log-probabilities over the last dimension: they sum to 1.
+
+    The M-step writes ``log c - log sum(c)`` in the model's dtype, each log within a few ulps
+    of its magnitude (below 50 for any counts), so the log-sum-exp is 0 within about 100
+    eps; 1000 eps leaves a margin and refuses any probability off by more (2e-13 in float64).
+    """
+    total = torch.logsumexp(value.to(torch.float64), -1)
+    index = _first(total.abs() > 1000 * torch.finfo(value.dtype).eps)
+    if index is not None:
+        raise ModelFileError(
+            path, f"tensor {name!r} holds log-probabilities whose probabilities sum to {math.exp(float(total[index])):.6g}, not 1"
+        )
+
+
+def _first(mask: torch.Tensor) -> tuple[int, ...] | None:
+    """The index of the first True entry of ``mask``, or None."""
+    found = mask.nonzero()
+    return tuple(int(i) for i in found[0]) if len(found) else None
+
+
+def _entry(value: torch.Tensor, index: tuple[int, ...]) -> str:
+    """``"entry [i, j] = v"`` of ``value``."""
+    return f"entry {list(index)} = {float(value[index]):.6g}"
+
+
+def _options_text(header: Mapping[str, Any]) -> str:
+    """The header's options as ``name=value`` for messages."""
+    return ", ".join(f"{key}={value!r}" for key, value in sorted(header["options"].items())) or "no options"
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters, so a hostile header cannot fill a message."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -1,8 +1,14 @@
-"""Model files: exact round trip, and refusal of every kind of bad file without unpickling."""
+"""Model files: exact round trip, the checksum, permissions, and refusal of bad files without unpickling.
+
+Files that load but are not models, damaged files and files that describe more
+than they hold (a header contradicting the tensors, non-finite parameters, ...) are
+refused through the command line in ``test_modelfile_validation.py``; the loader
+under random input is in ``test_fuzz_modelfile.py``.
+"""
 
 from __future__ import annotations
 
-import json
+import os
 import pickle
 
 import pytest
@@ -12,7 +18,7 @@ from safetensors.torch import save_file
 
 import inference
 from phasemodels.model import InputDrivenARHMM
-from phasemodels.modelfile import FORMAT, ModelFileError, fit_summary, load_model, save_model
+from phasemodels.modelfile import FORMAT, ModelFileError, fit_summary, load_model, save_model, tensor_checksum
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
 
@@ -71,6 +77,43 @@ def test_structural_options_round_trip(fitted, tmp_path):
     assert header.options == options and header.transition_features == "force+state"
     assert header.hyperparameters["l2"] == 2.0
     assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
+
+
+def test_checksum_is_stored_and_files_without_one_still_load(saved):
+    path, model, _ = saved
+    tensors, metadata = _file_parts(path)
+    assert metadata["checksum"] == tensor_checksum(tensors) == tensor_checksum(model.state_dict())
+    del metadata["checksum"]  # a file written before the checksum existed
+    save_file(tensors, str(path), metadata=metadata)
+    loaded, _ = load_model(path)
+    for name, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], value), name
+
+
+def test_checksum_covers_names_dtypes_shapes_and_bytes():
+    base = {"a": torch.arange(6, dtype=torch.float64).reshape(2, 3), "b": torch.tensor([True, False])}
+    variants = [
+        {"c": base["a"], "b": base["b"]},  # a name
+        {"a": base["a"].reshape(3, 2), "b": base["b"]},  # a shape, same bytes
+        {"a": base["a"].view(torch.int64), "b": base["b"]},  # a dtype, same bytes
+        {"a": base["a"].flip(0), "b": base["b"]},  # the bytes
+        {"a": base["a"], "b": base["b"], "extras.c": torch.zeros(0)},  # one more (empty) tensor
+    ]
+    digests = {tensor_checksum(base), *(tensor_checksum(variant) for variant in variants)}
+    assert len(digests) == 1 + len(variants)
+    assert tensor_checksum(dict(reversed(base.items()))) == tensor_checksum(base)  # sorted by name
+    assert tensor_checksum(base).startswith("sha256:") and len(tensor_checksum(base)) == len("sha256:") + 64
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_model_files_get_the_users_umask(fitted, tmp_path, umask):
+    model, _, _ = fitted
+    previous = os.umask(umask)
+    try:
+        path = save_model(model, tmp_path / "model.safetensors")
+    finally:
+        os.umask(previous)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask
 
 
 def test_custom_features_need_the_callable_at_load(fitted, tmp_path):
@@ -148,26 +191,6 @@ def test_refuses_missing_and_unexpected_tensors(saved):
     tensors["emissions.0.offset"] = torch.zeros(3, dtype=torch.float64)
     save_file(tensors, str(path), metadata=metadata)
     with pytest.raises(ModelFileError, match=r"unexpected tensors \['emissions.0.offset'\]"):
-        load_model(path)
-
-
-def test_refuses_header_that_contradicts_tensors(saved):
-    path, _, _ = saved
-    tensors, metadata = _file_parts(path)
-    header = json.loads(metadata["header"])
-    header["n_phases"] = 3
-    metadata["header"] = json.dumps(header)
-    save_file(tensors, str(path), metadata=metadata)
-    with pytest.raises(ModelFileError, match="the header implies"):
-        load_model(path)
-
-
-def test_refuses_non_finite_parameters(saved):
-    path, _, _ = saved
-    tensors, metadata = _file_parts(path)
-    tensors["emissions.0.scale_tril"][0, 0, 0] = float("nan")
-    save_file(tensors, str(path), metadata=metadata)
-    with pytest.raises(ModelFileError, match="'emissions.0.scale_tril' holds non-finite values"):
         load_model(path)
 
 
