@@ -494,7 +494,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The argument parser of the subcommands; lazy ones get their arguments only when ``command`` is theirs."""
+    """The argument parser of the subcommands; lazy ones get their arguments only when ``command`` is
+    theirs (all of them for ``None``, none for a name that is no subcommand's)."""
     parser = argparse.ArgumentParser(
         prog="phasemodels", description="Segment in-contact robot demonstrations into phases."
     )
@@ -516,7 +517,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 success, 2 bad input)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     asked = next((word for word in argv if not word.startswith("-")), None)
-    args = build_parser(asked if asked in SUBCOMMANDS else None).parse_args(argv)
+    # No subcommand named: the top-level help and errors need no lazy subcommand's arguments.
+    args = build_parser(asked if asked in SUBCOMMANDS else "").parse_args(argv)
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         try:

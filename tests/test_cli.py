@@ -105,6 +105,17 @@ def test_robot_subcommands_are_imported_only_when_asked_for():
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
+@pytest.mark.parametrize("argv", [["--help"], ["fit", "--help"], ["segment", "--help"], ["nonsense"]])
+def test_help_and_argument_errors_import_no_torch(argv):
+    code = (
+        "import sys; from phasemodels.cli import main\n"
+        f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+        "sys.exit(1 if 'torch' in sys.modules else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, "torch was imported"
+
+
 def _write(directory, name, text):
     path = directory / name
     path.write_text(text)
