@@ -37,9 +37,11 @@ anything the header describes is allocated:
   ``min_duration`` and ``dynamics_order`` within :data:`MAX_PHASES`,
   :data:`MAX_MIN_DURATION` and :data:`MAX_DYNAMICS_ORDER`, ``wrench_dof > 0``,
   ``wrench_min_std >= 0``);
-- its tensors' names, shapes and dtypes against those of the model the header
-  describes, built first on torch's ``meta`` device (which allocates nothing),
-  so the model that is then built is exactly as large as the file's tensors;
+- the size of the model the header describes against the file's tensors, before
+  it is built: its transition weights and dynamics coefficients alone must not
+  outnumber the values the file holds (:func:`_check_model_size`), so a small file
+  cannot make the loader build a large model; then the built model's tensor
+  names, shapes and dtypes against the file's;
 - the checksum;
 - its parameters as a model: finite and within ``sqrt`` of the dtype's largest
   number; covariance factors (``scale_tril``, ``bound_tril``) lower triangular
@@ -56,7 +58,6 @@ The JSON extras and ``extras.*`` tensors are left as they are: their readers
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
@@ -332,14 +333,15 @@ def load_model(
             header = _read_header(path, metadata)
             slices = {name: handle.get_slice(name) for name in handle.keys()}
             found = {name: (tuple(piece.get_shape()), piece.get_dtype()) for name, piece in slices.items()}
-            _check_tensors(path, _empty_model(path, header, transition_features, torch.device("meta")), header, found)
+            _check_model_size(path, header, found)
+            model = _empty_model(path, header, transition_features)
+            _check_tensors(path, model, header, found)
             tensors = {name: handle.get_tensor(name) for name in found}
     except SafetensorError as error:
         raise ModelFileError(path, f"is not a readable safetensors model file ({error})") from None
     _check_checksum(path, metadata, tensors)
     parameters = {name: value for name, value in tensors.items() if not name.startswith(EXTRAS_PREFIX)}
     _check_parameters(path, parameters)
-    model = _empty_model(path, header, transition_features)
     for name, value in model.state_dict().items():  # the masks the header's options imply
         if value.dtype == torch.bool and not torch.equal(parameters[name], value.cpu()):
             raise ModelFileError(
@@ -501,11 +503,29 @@ def _check_options(path: Path, options: Mapping[str, Any]) -> None:
             raise ModelFileError(path, f"the header's option {name!r} is {_short(options[name])}; it must be {expected}")
 
 
-def _empty_model(
-    path: Path, header: dict[str, Any], transition_features: FeatureFunction | None, device: torch.device | None = None
-) -> InputDrivenARHMM:
-    """A built model with the header's layout, ready for the file's tensors (on ``device``:
-    ``meta`` gives the tensors' shapes and dtypes without allocating them)."""
+def _check_model_size(path: Path, header: dict[str, Any], found: Mapping[str, tuple]) -> None:
+    """Refuse a header whose model would hold more values than the file's tensors.
+
+    Every model of ``K`` phases over ``m`` state and ``w`` wrench coordinates with
+    ``D`` transition features and dynamics of order ``p`` holds ``K x K x D``
+    transition weights and ``K x m x (p m + w + 1)`` dynamics coefficients, and the
+    file must hold every tensor of the model. Counting those two alone (a lower
+    bound of the model's size; its other tensors are smaller than these) keeps the
+    model built next within a few times the file's own values.
+    """
+    phases, state, wrench = header["n_phases"], len(header["state_names"]), len(header["wrench_names"])
+    order = header["options"].get("dynamics_order", 1)
+    needed = phases * phases * len(header["feature_names"]) + phases * state * (order * state + wrench + 1)
+    held = sum(math.prod(shape) for name, (shape, _) in found.items() if not name.startswith(EXTRAS_PREFIX))
+    if needed > held:
+        raise ModelFileError(
+            path, f"the header describes a model of at least {needed} values ({phases} phases, {state} state and "
+                  f"{wrench} wrench coordinates), but the file's tensors hold {held}"
+        )
+
+
+def _empty_model(path: Path, header: dict[str, Any], transition_features: FeatureFunction | None) -> InputDrivenARHMM:
+    """A built model with the header's layout, ready for the file's tensors."""
     name = header["transition_features"]
     if header["custom_features"]:
         if transition_features is None:
@@ -523,10 +543,8 @@ def _empty_model(
         features = BUILTIN[name]
     hyper = {key: float(header["hyperparameters"][key]) for key in HYPERPARAMETERS}
     try:
-        with torch.device(device) if device is not None else contextlib.nullcontext():
-            dtype = DTYPES[header["dtype"]]
-            model = InputDrivenARHMM(header["n_phases"], features, dtype=dtype, **hyper, **header["options"])
-            model.build(header["state_names"], header["wrench_names"], feature_dim=len(header["feature_names"]))
+        model = InputDrivenARHMM(header["n_phases"], features, dtype=DTYPES[header["dtype"]], **hyper, **header["options"])
+        model.build(header["state_names"], header["wrench_names"], feature_dim=len(header["feature_names"]))
         names = model.feature_names
     except (ValueError, TypeError, RuntimeError) as error:
         raise ModelFileError(path, f"the header does not describe a valid model ({error})") from None

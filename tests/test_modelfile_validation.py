@@ -162,7 +162,9 @@ CASES = {
     "unknown mirror axis": (_entry(("options", "mirror"), "w"), "option 'mirror' is 'w'"),
     "n_phases 10^9": (_entry(("n_phases",), 10**9), "n_phases is 1000000000; it must be from 1 to"),
     "n_phases 0": (_entry(("n_phases",), 0), "n_phases is 0"),
-    "n_phases the tensors do not have": (_entry(("n_phases",), 5), "'emissions.0.transition_matrix' has shape [2, 3, 3], the header implies [5, 3, 3]"),
+    "n_phases the tensors do not have": (_entry(("n_phases",), 3), "'emissions.0.transition_matrix' has shape [2, 3, 3], the header implies [3, 3, 3]"),
+    # K^2 D + K m (p m + w + 1) = 1000^2 * 4 + 1000 * 3 * (2 * 3 + 3 + 1) for the file's order-2 model
+    "n_phases larger than the file": (_entry(("n_phases",), 1000), "the header describes a model of at least 4030000 values (1000 phases"),
     "repeated state names": (_entry(("state_names",), ["x", "x", "z"]), "'state_names' is ['x', 'x', 'z']"),
     # sizes and structure of the file
     "header length of 2^60": (_header_length(2**60), f"more than the {MAX_HEADER_BYTES} a model file's may have"),
