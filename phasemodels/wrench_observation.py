@@ -123,25 +123,36 @@ class WrenchObservation(nn.Module):
         self.starting = True
 
     def log_likelihood(self, data) -> Tensor:
-        """``(N, T, K)`` log density of w_t: the Gaussian (or t) of c(w_t) plus the log-Jacobian."""
-        coordinates, log_jacobian = self.contact_coordinates(data.wrench)
-        if self.dof is None:
-            density = torch.distributions.MultivariateNormal(self.mean, scale_tril=self.scale_tril, validate_args=False)
-        else:
-            from pyro.distributions import MultivariateStudentT
+        """``(N, T, K)`` log density of w_t: the Gaussian (or t) of c(w_t) plus the log-Jacobian.
 
-            dof = torch.tensor(self.dof, dtype=self.mean.dtype, device=self.mean.device)
-            density = MultivariateStudentT(dof, self.mean, self.scale_tril, validate_args=False)
-        return density.log_prob(coordinates[..., None, :]) + log_jacobian[..., None]
+        Written out rather than taken from a distribution class: exact inference
+        imports no Pyro (whose ``MultivariateStudentT`` this equals), and torch's
+        distributions check their shapes with torch's symbolic-shape machinery,
+        a second of imports on first use.
+        """
+        coordinates, log_jacobian = self.contact_coordinates(data.wrench)
+        squares = self.squared_distances(coordinates)
+        w = self.wrench_dim
+        log_det = self.scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        if self.dof is None:
+            density = -0.5 * squares - log_det - 0.5 * w * math.log(2.0 * math.pi)
+        else:
+            nu = float(self.dof)
+            constant = math.lgamma(0.5 * (nu + w)) - math.lgamma(0.5 * nu) - 0.5 * w * math.log(nu * math.pi)
+            density = constant - log_det - 0.5 * (nu + w) * torch.log1p(squares / nu)
+        return density + log_jacobian[..., None]
+
+    def squared_distances(self, coordinates: Tensor) -> Tensor:
+        """``(..., K)`` squared whitened distances ``|L_k^-1 (c - mu_k)|^2`` of contact coordinates ``(..., w)``."""
+        residual = (coordinates[..., None, :] - self.mean)[..., None]  # (..., K, w, 1)
+        return torch.linalg.solve_triangular(self.scale_tril, residual, upper=False)[..., 0].square().sum(-1)
 
     def scale_weights(self, coordinates: Tensor) -> Tensor:
         """``(n, K)`` E[u | c, class k] = (nu + w) / (nu + delta^2) of contact coordinates ``(n, w)``
         under the current parameters (ones for the Gaussian and for the first M-step of a fit)."""
         if self.dof is None or self.starting:
             return coordinates.new_ones(coordinates.shape[0], self.num_phases)
-        residual = (coordinates[:, None, :] - self.mean).transpose(0, 1)[..., None]  # (K, n, w, 1)
-        whitened = torch.linalg.solve_triangular(self.scale_tril[:, None], residual, upper=False)[..., 0]
-        return ((self.dof + self.wrench_dim) / (self.dof + whitened.square().sum(-1))).T
+        return (self.dof + self.wrench_dim) / (self.dof + self.squared_distances(coordinates))
 
     def m_step(self, data, gamma: Tensor) -> None:
         """Weighted mean and (floored) covariance of c(w) from phase posteriors ``gamma (N, T, K)``.

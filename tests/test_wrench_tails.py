@@ -4,6 +4,9 @@ The model file records it (``test_wrench_spread``); the exact posteriors with it
 checked against enumeration in ``test_components``.
 """
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -132,3 +135,25 @@ def test_fit_flag(tmp_path):
     assert result.returncode == 0, result.stderr
     loaded, header = load_model(out)
     assert header.options["wrench_dof"] == 4 and loaded.wrench_dof == 4
+
+
+def test_exact_inference_with_every_option_imports_no_pyro():
+    """Fitting, smoothing, Viterbi and both filters of a model with every option on never import Pyro."""
+    code = """
+import sys
+import inference, phasemodels as pm
+from phasemodels.synthetic import reference_model, sample_demonstrations
+from robot.fast_filter import FastPhaseFilter
+truth = reference_model(2)
+demos = sample_demonstrations(truth, 2, 60, seed=0)
+model = pm.InputDrivenARHMM(2, wrench_observation=True, wrench_min_std=0.2, wrench_dof=4.0, mirror="x",
+                            ordered=True, sticking=True, dynamics_order=2, ridge=1.0)
+inference.fit_em(model, demos, restarts=1, seed=0, max_iter=3)
+inference.posterior(model, demos[0]); inference.viterbi(model, demos[0]); inference.filtered(model, demos[0])
+online, fast = inference.PhaseFilter(model), FastPhaseFilter(model)
+for state, wrench in zip(demos[0].state[:5], demos[0].wrench[:5]):
+    online.update(state, wrench); fast.update(state, wrench)
+sys.exit(3 if "pyro" in sys.modules else 0)
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr or "pyro was imported"
