@@ -4,25 +4,42 @@
 :func:`add_reproduce_arguments`/:func:`run_reproduce` and
 :func:`add_demo_arguments`/:func:`run_demo` in. ``fit`` calls
 :func:`attach_primitives` so that a model file carries its impedance primitives
-(``extras["primitives"]``), which ``reproduce`` needs.
+(``extras["primitives"]``), which ``reproduce`` needs, and the demonstrations'
+workspace box and end point (``extras["workspace"]``, ``extras["goal"]``).
 
-Exit status: 0 when the run reached the task's goal, 1 when it ended without
-(a safety limit, the time limit), 2 on bad input with one line on stderr.
+Exit status of ``reproduce`` (:data:`EXIT_STATUS`), one per way a run ends:
+
+- 0: the goal was reached (simulator), or the task's last phase ended (FRI);
+- 1: a safety stop: a safety limit broke or a measurement was implausible;
+- 2: bad input, with one line on stderr;
+- 3: the FRI link fell silent for ``--timeout`` s;
+- 4: the time limit ``--max-time`` (or the simulator's own clock) ran out first;
+- 130, 143: stopped by SIGINT (Ctrl-C) or SIGTERM, with one line on stderr.
+
+Whatever the ending, the last command is a hold and the run log is written.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
+import socket
+import sys
+import threading
 import time
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from .evaluation import identifiable_options
+from .safety import DEFAULT_WORKSPACE_MARGIN, SafetyLimits
 
 __all__ = [
     "DEMO_MODEL_OPTIONS",
+    "EXIT_STATUS",
     "add_demo_arguments",
     "add_reproduce_arguments",
     "attach_primitives",
@@ -45,16 +62,26 @@ class CommandError(ValueError):
 
 
 def attach_primitives(model, demos: Sequence, **learn_options) -> dict[str, Any]:
-    """The model-file extras holding the primitives learned for ``model`` from ``demos``.
+    """The model-file extras for reproducing with ``model``, learned from ``demos``.
 
-    Pass the result as ``extras=`` to :func:`phasemodels.modelfile.save_model`;
-    :func:`load_primitives` reads them back.
+    ``"primitives"``: the impedance primitives (:func:`load_primitives` reads them back);
+    ``"workspace"``: ``{"low": [x, y, z], "high": [x, y, z]}``, the demonstrations'
+    position bounding box in m (``reproduce`` adds ``--workspace-margin`` on every side);
+    ``"goal"``: ``[x, y, z]``, the mean of the demonstrations' final positions (where the
+    last phase ends, :meth:`robot.Sequencer.finished`). Pass the result as ``extras=`` to
+    :func:`phasemodels.modelfile.save_model`.
     """
     from robot.learning import learn_primitives
     from robot.primitives import primitives_to_dict
 
     primitives = learn_primitives(model, demos, **learn_options)
-    return {"primitives": primitives_to_dict(primitives)}
+    positions = np.concatenate([np.asarray(demo.state)[:, :3] for demo in demos])
+    goal = np.mean([np.asarray(demo.state)[-1, :3] for demo in demos], axis=0)
+    return {
+        "primitives": primitives_to_dict(primitives),
+        "workspace": {"low": positions.min(axis=0).tolist(), "high": positions.max(axis=0).tolist()},
+        "goal": goal.tolist(),
+    }
 
 
 def load_primitives(path, header) -> list:
@@ -76,6 +103,21 @@ def load_primitives(path, header) -> list:
 
 # -- reproduce ----------------------------------------------------------------------------
 
+# Exit status per way a run ends (robot.backend.Ending), and for the two signals.
+EXIT_STATUS: dict[str, int] = {
+    "goal": 0, "last phase": 0, "safety": 1, "silence": 3, "time": 4, "ended": 4, "SIGINT": 130, "SIGTERM": 143,
+}
+SIMULATOR_MAX_TIME = 15.0
+EXIT_STATUS_EPILOG = """exit status:
+  0    the goal was reached (simulator) or the task's last phase ended (FRI)
+  1    safety stop: a safety limit broke, or a measurement was implausible
+  2    bad input (one line on stderr)
+  3    FRI link silent for --timeout s
+  4    the time limit (--max-time, or the simulator's own clock) ran out
+  130  stopped by SIGINT (Ctrl-C), one line on stderr
+  143  stopped by SIGTERM, one line on stderr
+Every run ends with a hold command (zero added wrench) and writes --out."""
+
 
 def _start(text: str) -> np.ndarray:
     try:
@@ -87,30 +129,102 @@ def _start(text: str) -> np.ndarray:
     return values
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 0..65535, got {text!r}")
+    return value
+
+
+def _address(text: str) -> str:
+    """An IPv4 address, or a host name resolved to one (the client compares source addresses)."""
+    try:
+        return socket.gethostbyname(text)
+    except (OSError, UnicodeError):
+        raise argparse.ArgumentTypeError(f"not an IPv4 address or a known host name: {text!r}") from None
+
+
 def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``phasemodels reproduce MODEL --task TASK [--start X,Y,Z] [--seed S] --out RUN.csv``."""
+    """Arguments of ``phasemodels reproduce MODEL (--task TASK | --fri PORT) --out RUN.csv``; the exit statuses as epilog."""
+    from phasemodels.cli import _non_negative as non_negative, _positive_float as positive
+
+    parser.epilog = EXIT_STATUS_EPILOG
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("model", metavar="MODEL", help="model file written by 'phasemodels fit' (with primitives)")
     parser.add_argument("--task", choices=TASKS, help="simulated task to reproduce")
-    parser.add_argument("--fri", type=int, metavar="PORT", help="serve a KUKA controller over FRI on PORT")
-    parser.add_argument("--timeout", type=float, default=1.0, help="--fri: stop after this many seconds of silence (default 1)")
+    parser.add_argument("--fri", type=_port, metavar="PORT", help="serve a KUKA controller over FRI on UDP PORT")
+    parser.add_argument("--fri-bind", type=_address, default="0.0.0.0", metavar="HOST",
+                        help="--fri: interface to listen on (default 0.0.0.0, every interface)")
+    parser.add_argument("--fri-peer", type=_address, metavar="HOST",
+                        help="--fri: the controller's address; datagrams from elsewhere are ignored "
+                             "(default: whoever sends the first valid measurement)")
+    parser.add_argument("--timeout", type=positive, default=1.0,
+                        help="--fri: end the run after this many seconds of silence (default 1)")
     parser.add_argument("--start", type=_start, metavar="X,Y,Z", help="start position in m (default: the task's)")
     parser.add_argument("--side", help="valley: left or right start (default left)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
-    parser.add_argument("--max-force", type=float, default=40.0, help="force limit in N (default 40)")
-    parser.add_argument("--max-time", type=float, default=15.0, help="time limit in s (default 15)")
+    parser.add_argument("--max-force", type=positive, default=40.0, help="force limit in N (default 40)")
+    parser.add_argument("--max-time", type=positive, default=None,
+                        help=f"time limit in s (default {SIMULATOR_MAX_TIME:g} in the simulator, none over FRI)")
+    parser.add_argument("--workspace-margin", type=non_negative, default=None, metavar="M",
+                        help="m added on every side of the demonstrations' box that measurements must stay in "
+                             f"(default {DEFAULT_WORKSPACE_MARGIN:g})")
     parser.add_argument("--out", required=True, metavar="RUN.csv", help="run log to write (.csv or .parquet)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
 
 
+def _limits(args: argparse.Namespace, header):
+    """The run's :class:`SafetyLimits`: ``--max-force``, ``--max-time`` and the model's workspace box."""
+    max_time = args.max_time if args.max_time is not None or args.fri is not None else SIMULATOR_MAX_TIME
+    workspace = header.extras.get("workspace")
+    if workspace is None:
+        warnings.warn(f"{args.model}: the model file has no workspace (an older file): running without a workspace "
+                      "box; refit it with 'phasemodels fit' to get one")
+        return SafetyLimits(max_force=args.max_force, max_time=max_time)
+    margin = DEFAULT_WORKSPACE_MARGIN if args.workspace_margin is None else args.workspace_margin
+    try:
+        return SafetyLimits.box(workspace["low"], workspace["high"], margin, max_force=args.max_force, max_time=max_time)
+    except (KeyError, TypeError, ValueError) as error:
+        raise CommandError(f"{args.model}: bad workspace in the model file ({error})") from None
+
+
+@contextmanager
+def _stopped_by_signals(sequencer):
+    """SIGINT and SIGTERM stop ``sequencer`` (its run ends cleanly) while inside; yields the signal's name, once caught.
+
+    The previous handlers come back on exit. Outside the main thread, where Python
+    cannot install handlers, nothing is installed.
+    """
+    caught: list[str] = []
+
+    def handle(number, frame) -> None:
+        if not caught:
+            caught.append(signal.Signals(number).name)
+        sequencer.stop(f"stopped by {caught[0]}")
+
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
+    previous = {number: signal.signal(number, handle) for number in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield caught
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
 def run_reproduce(args: argparse.Namespace) -> int:
-    """Reproduce a task with a model file's phases and primitives; write the run log.
+    """Reproduce a task with a model file's phases and primitives; write the run log; return the exit status.
 
     Bad input raises :class:`CommandError`; the command line reports it with exit status 2.
+    The other statuses are :data:`EXIT_STATUS`'s (the module docstring).
     """
     from phasemodels.modelfile import load_model
 
     import robot.sim
-    from robot.safety import SafetyLimits
     from robot.sequencer import Sequencer
 
     out = Path(args.out)
@@ -124,13 +238,15 @@ def run_reproduce(args: argparse.Namespace) -> int:
         raise CommandError("give either --task valley|corner|hose or --fri PORT")
     model, header = load_model(args.model)
     primitives = load_primitives(args.model, header)
-    limits = SafetyLimits(max_force=args.max_force, max_time=args.max_time)
+    limits = _limits(args, header)
+    goal = header.extras.get("goal")
     if args.fri is not None:
         from robot.fri import FRIBackend
 
         # The model must have been trained in the frame FRI reports: msrCartPos (base frame) and
-        # estExtTcpFT, which the robot program must express in the base frame too.
-        backend = FRIBackend(port=args.fri, timeout=args.timeout)
+        # estExtTcpFT, which the robot program must express in the base frame too (docs/reproduce.md).
+        backend = FRIBackend(port=args.fri, host=args.fri_bind, timeout=args.timeout, peer=args.fri_peer, limits=limits)
+        where = f"FRI {args.fri_bind}:{args.fri}"
     else:
         rotational = robot.sim.make_scene(args.task).rotational
         if rotational != (tuple(model.state_names[3:]) == ("rx", "ry", "rz")):
@@ -138,19 +254,35 @@ def run_reproduce(args: argparse.Namespace) -> int:
                 f"{args.model}: a model of state {list(model.state_names)} cannot drive the {args.task} task"
             )
         backend_type = {"valley": robot.sim.Valley, "corner": robot.sim.Corner, "hose": robot.sim.Hose}[args.task]
-        backend = backend_type(args.start, side=args.side, seed=args.seed, time_limit=args.max_time + 1.0)
+        backend = backend_type(args.start, side=args.side, seed=args.seed, time_limit=limits.max_time + 1.0)
+        where = args.task
     try:
-        log = Sequencer(model, primitives, backend, limits).run()
-    finally:
+        sequencer = Sequencer(model, primitives, backend, limits, goal=goal)
+    except ValueError as error:
         backend.close()
-    log.save(out, overwrite=args.force)
-    where = args.task or f"FRI port {args.fri}"
-    if args.fri is not None:  # a real robot's success is judged by the person watching it
-        print(f"{where}: stopped after {log.duration:.2f} s ({log.stop_reason}); wrote {out}")
-        return 0
-    outcome = "reached the goal" if log.success else "did not reach the goal"
-    print(f"{where}: {outcome} after {log.duration:.2f} s ({log.stop_reason}); wrote {out}")
-    return 0 if log.success else 1
+        raise CommandError(f"{args.model}: {error}") from None
+    if args.fri is not None:
+        print(f"{where}: listening for the controller", flush=True)
+    log = None
+    with _stopped_by_signals(sequencer) as caught:
+        try:
+            log = sequencer.run()
+        finally:
+            try:
+                backend.close()  # FRI: a final hold if the last command carried a wrench
+            finally:
+                if log is None:  # run() raised: keep what was logged so far
+                    log = sequencer.log("error", None)
+                log.save(out, overwrite=args.force)
+        peer = getattr(backend, "peer", None)
+        if peer is not None:
+            where += f", controller {peer[0]}:{peer[1]}"
+        if caught:
+            print(f"phasemodels reproduce: {where}: {log.stop_reason} after {log.duration:.2f} s; held and wrote {out}",
+                  file=sys.stderr)
+            return EXIT_STATUS[caught[0]]
+    print(f"{where}: {log.ending.value}: {log.stop_reason} after {log.duration:.2f} s; wrote {out}", flush=True)
+    return EXIT_STATUS.get(log.ending.value, EXIT_STATUS["ended"])
 
 
 # -- demo ---------------------------------------------------------------------------------
@@ -174,6 +306,7 @@ def run_demo(args: argparse.Namespace) -> int:
     import torch
 
     import inference
+    from phasemodels.cli import check_output_directory, save_figure
     from phasemodels.modelfile import fit_summary, save_model
     from phasemodels.metrics import best_permutation_accuracy
 
@@ -182,7 +315,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from robot.sim import ValleyScene, simulate_demonstrations
     from robot.simulated_batch import SimulatedBatch, run_batch
 
-    out = Path(args.out)
+    out = check_output_directory(args.out)
     existing = [out / name for name in DEMO_FILES if (out / name).exists()]
     if existing and not args.force:
         raise CommandError(f"{existing[0]}: exists already; pass --force to replace it")
@@ -194,7 +327,7 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"simulated {len(demos)} valley demonstrations for learning, {len(evaluation)} for evaluation")
     model, result, table, figure = _choose_and_fit(demos, args.seed)
     if figure is not None:
-        figure.savefig(out / "selection.png", dpi=120)
+        save_figure(figure, out / "selection.png", overwrite=args.force)
     k = model.n_phases
     accuracies = {}
     for label, group in (("learning", demos), ("evaluation", evaluation)):
@@ -204,7 +337,7 @@ def run_demo(args: argparse.Namespace) -> int:
         accuracies[label] = float(best_permutation_accuracy(truth, predicted, max(k, 3)))
     print(f"K = {k}; segmentation accuracy (best label permutation): " + ", ".join(f"{a} {v:.3f}" for a, v in accuracies.items()))
     extras = attach_primitives(model, demos)
-    save_model(model, out / "model.safetensors", fit_summary(result, DEMO_RESTARTS), extras=extras, overwrite=True)
+    save_model(model, out / "model.safetensors", fit_summary(result, DEMO_RESTARTS), extras=extras, overwrite=args.force)
     from robot.primitives import primitives_from_dict
 
     primitives = primitives_from_dict(extras["primitives"])
@@ -221,11 +354,12 @@ def run_demo(args: argparse.Namespace) -> int:
     times = [log.duration for log in logs if log.stop_reason == "success"]
     print(f"reproduction: {sum(successes)}/{len(logs)} reached the end of the valley"
           + (f", median time {np.median(times):.2f} s" if times else ""))
-    phase_figure(logs[0]).savefig(out / "phases.png", dpi=120)
-    path_figure(logs, scene, demos).savefig(out / "paths.png", dpi=120)
-    force_figure(logs[0]).savefig(out / "forces.png", dpi=120)
+    save_figure(phase_figure(logs[0]), out / "phases.png", overwrite=args.force)
+    save_figure(path_figure(logs, scene, demos), out / "paths.png", overwrite=args.force)
+    save_figure(force_figure(logs[0]), out / "forces.png", overwrite=args.force)
     write_summary(
         out / "summary.md",
+        overwrite=args.force,
         table=table,
         num_phases=k,
         accuracies=accuracies,

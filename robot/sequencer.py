@@ -38,6 +38,12 @@ observation yet.
 
 A run ends cleanly (zero wrench sent, reason recorded) on a safety limit, when the
 backend ends, or when ``backend.success()`` has held for ``success_hold`` seconds.
+A backend without a success test (FRI) ends when the task's last phase has ended
+(:meth:`Sequencer.finished`), or when someone calls :meth:`Sequencer.stop`.
+
+Every measurement passes :meth:`SafetyLimits.implausible` before the filter sees it;
+one that fails is logged with a zero command (its phase and probabilities repeat the
+previous tick's), never fed to the filter, and ends the run as a safety stop.
 """
 
 from __future__ import annotations
@@ -56,7 +62,9 @@ from scipy.spatial.transform import Rotation
 
 import inference
 
-from robot.backend import Backend, RobotReading
+from phasemodels.files import write_atomically
+
+from robot.backend import Backend, Ending, RobotReading
 from robot.fast_filter import FastPhaseFilter
 from robot.primitives import ImpedancePrimitive, PrimitiveExecutor
 from robot.safety import SafetyLimits
@@ -113,6 +121,11 @@ class PhaseDecider:
         self._candidate = -1
         self._streak = 0
 
+    @property
+    def ticks_in_phase(self) -> int:
+        """Ticks decided since the active phase became active (at the start or a switch)."""
+        return self._dwell
+
     def decide(self, probabilities: np.ndarray) -> int:
         """The phase to run now, given the predictive probabilities ``(K,)``."""
         best = int(np.argmax(probabilities))
@@ -153,6 +166,7 @@ class RunLog:
         rotational, torques: whether the log has quaternion and torque columns.
         stop_reason: why the run ended (``"success"``, a safety limit, ``"backend ended"``).
         success: ``backend.success()`` at the end, or ``None`` if the backend has no such test.
+        ending: how it ended, a :class:`robot.backend.Ending`.
     """
 
     time: np.ndarray
@@ -168,6 +182,7 @@ class RunLog:
     stop_reason: str = ""
     success: bool | None = None
     info: dict = field(default_factory=dict)
+    ending: Ending = Ending.ENDED
 
     @property
     def duration(self) -> float:
@@ -191,24 +206,21 @@ class RunLog:
         return pd.DataFrame(columns)
 
     def save(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
-        """Write :meth:`to_dataframe` to ``.csv`` (full float precision) or ``.parquet``."""
+        """Write :meth:`to_dataframe` to ``.csv`` (full float precision) or ``.parquet``.
+
+        Through :func:`phasemodels.files.write_atomically`: never a half-written file, and
+        without ``overwrite`` an existing ``path`` raises :class:`phasemodels.files.OutputExistsError`.
+        """
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix not in (".csv", ".parquet"):
             raise ValueError(f"{path}: unknown extension {path.suffix!r}; expected .csv or .parquet")
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists already; pass overwrite=True to replace it")
-        if not path.parent.is_dir():
-            raise FileNotFoundError(f"{path}: directory {path.parent} does not exist")
         frame = self.to_dataframe()
-        temporary = path.parent / f".{path.name}.tmp"
-        try:
+
+        def write(temporary: Path) -> None:
             frame.to_csv(temporary, index=False) if suffix == ".csv" else frame.to_parquet(temporary, index=False)
-            os.replace(temporary, path)
-        except BaseException:
-            temporary.unlink(missing_ok=True)
-            raise
-        return path
+
+        return write_atomically(path, write, overwrite=overwrite)
 
 
 class Sequencer:
@@ -233,6 +245,9 @@ class Sequencer:
             rule (:class:`PhaseDecider`).
         static_timeout: a static phase ends after this many times its demonstrated
             duration (the control period is the backend's, 10 ms without one).
+        goal: ``(3,)`` where the demonstrations ended (a model file's ``extras["goal"]``),
+            or ``None``; with ``goal_tolerance``, ``rest_speed`` and ``rest_time`` it
+            defines the end of the last phase (:meth:`finished`).
         fast_filter: use :class:`robot.fast_filter.FastPhaseFilter` (the same numbers
             as :class:`inference.PhaseFilter`, tested to 1e-10, several times faster)
             when the model is one it knows; otherwise, or when false, the torch filter.
@@ -256,6 +271,10 @@ class Sequencer:
         dwell_ticks: int = 20,
         static_timeout: float = 2.0,
         fast_filter: bool = True,
+        goal=None,
+        goal_tolerance: float = 0.002,
+        rest_speed: float = 0.005,
+        rest_time: float = 0.1,
     ):
         num_phases = model.num_states
         if len(primitives) != num_phases:
@@ -276,6 +295,11 @@ class Sequencer:
         self.limits = limits or SafetyLimits()
         self.wrench_dim = len(wrench_names)
         self.success_hold = float(success_hold)
+        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64)
+        if self.goal is not None and (self.goal.shape != (3,) or not np.all(np.isfinite(self.goal))):
+            raise ValueError(f"goal must be a finite (3,) position, got {goal!r}")
+        self.goal_tolerance, self.rest_speed, self.rest_time = float(goal_tolerance), float(rest_speed), float(rest_time)
+        self._stop_request: str | None = None
         period = float(getattr(backend, "control_period", 0.01))
         timeouts = [
             _static_timeout_ticks(primitive, static_timeout, period) for primitive in self.primitives
@@ -306,7 +330,8 @@ class Sequencer:
         )
         self.executor = PrimitiveExecutor(self.primitives, self.executor.time_constant, self.executor.max_lead)
         self._rows: dict[str, list] = {key: [] for key in _LOG_KEYS}
-        self._previous_sample: tuple[float, np.ndarray] | None = None  # time and position of the last reading
+        self._previous: RobotReading | None = None  # the last plausible reading
+        self._limit_stop: tuple[Ending, str] | None = None  # the limit that ended the run
         self._start_time: float | None = None
         self._success_since: float | None = None
         self._reference = self._given_reference
@@ -315,30 +340,44 @@ class Sequencer:
     def control(self, reading: RobotReading, period: float) -> tuple[np.ndarray, str | None]:
         """One tick of the controller: the command ``(6,)`` for ``reading`` and a stop reason.
 
-        Updates the filter, decides the phase, checks the limits and steps the primitive
-        (the command is zero once a limit is broken), and logs the tick. The reason is
-        a limit's sentence, or ``None`` to go on.
+        First the reading's plausibility (:meth:`SafetyLimits.implausible`): an implausible
+        reading gets a zero command and is not shown to the filter. Then the filter, the
+        phase decision, the run limits, and the primitive's step (the command is zero
+        once a limit is broken, and while the backend's ``commanding`` is false). Every tick is logged. The reason is a limit's sentence,
+        or ``None`` to go on.
         """
+        implausible = self.limits.implausible(reading, self._previous, period)
+        wrench = np.asarray(reading.wrench, dtype=np.float64)
+        position = np.asarray(reading.position, dtype=np.float64)
+        if implausible:
+            self._limit_stop = (Ending.SAFETY, implausible)
+            rows = self._rows
+            k = self.model.num_states
+            probabilities = rows["probabilities"][-1] if rows["probabilities"] else np.full(k, 1.0 / k)
+            self._log_row(reading, position, wrench, np.zeros(6), self.decider.phase, probabilities)
+            return np.zeros(6), implausible
+        self._previous = reading
         start_time = self._start_time = reading.time if self._start_time is None else self._start_time
         state = self.model_state(reading)
-        wrench = np.asarray(reading.wrench, dtype=np.float64)
         probabilities = self.filter.update(state, wrench[: self.wrench_dim])
         if torch.is_tensor(probabilities):
             probabilities = probabilities.detach().cpu().numpy()
         phase = self.decider.decide(probabilities)
         if phase != self.executor.active:
             self.executor.switch(phase, state)
-        position = np.asarray(reading.position, dtype=np.float64)
-        previous, self._previous_sample = self._previous_sample, (reading.time, position)
-        speed = 0.0
-        if previous is not None:
-            # Over the time between the readings: a lost measurement leaves a gap of two periods.
-            elapsed = reading.time - previous[0]
-            speed = float(np.linalg.norm(position - previous[1])) / (elapsed if elapsed > 0 else period)
         self._forces.append(float(np.linalg.norm(wrench[:3])))
         window = self._forces[-max(1, int(round(self.limits.force_window / period))):]
-        violation = self.limits.violation(reading.time - start_time, position, wrench[:3], sum(window) / len(window), speed)
-        command = np.zeros(6) if violation else self.executor.step(state, period)
+        self._limit_stop = self.limits.violation(reading.time - start_time, sum(window) / len(window))
+        violation = None if self._limit_stop is None else self._limit_stop[1]
+        # A backend that will hold whatever it is sent (FRI out of command mode, or its link degraded)
+        # gets a zero wrench, and the primitive does not advance meanwhile: its setpoint would run
+        # ahead of a tool nobody pushes, and the stretched spring would push hard once the link is back.
+        held = not getattr(self.backend, "commanding", True)
+        command = np.zeros(6) if violation or held else self.executor.step(state, period)
+        self._log_row(reading, position, wrench, command, phase, probabilities)
+        return command, violation
+
+    def _log_row(self, reading: RobotReading, position, wrench, command, phase: int, probabilities) -> None:
         rows = self._rows
         rows["time"].append(reading.time)
         rows["position"].append(position)
@@ -348,7 +387,44 @@ class Sequencer:
         rows["phase"].append(phase)
         rows["probabilities"].append(probabilities)
         rows["true_phase"].append(-1 if reading.phase is None else int(reading.phase))
-        return command, violation
+
+    def finished(self, period: float) -> str | None:
+        """Whether the task's last phase has ended, as a sentence, or ``None``.
+
+        The last phase in the order must be active, and either
+
+        * the tool has reached where the demonstrations ended: its position, projected on
+          the last primitive's direction of motion, lies at most ``goal_tolerance`` before
+          ``goal``'s (a moving primitive and a known ``goal``; a primitive has a constant
+          speed, so it would carry the tool on past the demonstrations' end), or
+        * the phase has been active for its demonstrated duration (``info["duration"]``,
+          when known) and past its dwell, and the tool has come to rest: it moved less than
+          ``rest_speed`` x ``rest_time`` over the last ``rest_time`` s (a task ending
+          against a stop).
+        """
+        order, decider = self.decider.order, self.decider
+        positions = self._rows["position"]
+        if decider.phase != order[-1] or not positions:
+            return None
+        primitive = self.primitives[decider.phase]
+        position = positions[-1]
+        if self.goal is not None and primitive.speed > 0:
+            if float(np.dot(primitive.direction, position - self.goal)) >= -self.goal_tolerance:
+                return "last phase ended: reached the demonstrations' end"
+        active = decider.ticks_in_phase * period
+        duration = primitive.info.get("duration") or 0.0
+        rest_ticks = max(1, int(math.ceil(self.rest_time / period)))
+        if active >= duration and decider.ticks_in_phase > decider.dwell_ticks and len(positions) > rest_ticks:
+            if float(np.linalg.norm(position - positions[-1 - rest_ticks])) <= self.rest_speed * self.rest_time:
+                return "last phase ended: the tool came to rest"
+        return None
+
+    def stop(self, reason: str = "stopped") -> None:
+        """End the run at the next tick (and wake a backend blocked in ``tick``); signal-safe."""
+        self._stop_request = reason
+        stop_backend = getattr(self.backend, "stop", None)
+        if callable(stop_backend):
+            stop_backend()
 
     def succeeded(self, time: float, success: bool) -> bool:
         """Whether the task has ended: ``success`` has held for :attr:`success_hold` s at ``time``."""
@@ -357,8 +433,19 @@ class Sequencer:
         self._success_since = time if self._success_since is None else self._success_since
         return time - self._success_since >= self.success_hold - 1e-9
 
-    def log(self, stop_reason: str, success: bool | None) -> RunLog:
-        """The :class:`RunLog` of the ticks so far."""
+    def log(self, stop_reason: str, success: bool | None, ending: Ending | None = None) -> RunLog:
+        """The :class:`RunLog` of the ticks so far.
+
+        ``ending`` defaults to ``GOAL`` for ``"success"``, to the kind of the limit that
+        :meth:`control` reported when ``stop_reason`` is its sentence, else ``ENDED``.
+        """
+        if ending is None:
+            if stop_reason == "success":
+                ending = Ending.GOAL
+            elif self._limit_stop is not None and self._limit_stop[1] == stop_reason:
+                ending = self._limit_stop[0]
+            else:
+                ending = Ending.ENDED
         k = self.model.num_states
         empty = {"position": (0, 3), "orientation": (0, 4), "wrench": (0, 6), "commanded": (0, 6), "probabilities": (0, k)}
         arrays = {key: np.asarray(values) if values else np.zeros(empty.get(key, (0,))) for key, values in self._rows.items()}
@@ -376,32 +463,46 @@ class Sequencer:
             stop_reason=stop_reason,
             success=success,
             info={"phase_order": list(self.decider.order)},
+            ending=ending,
         )
 
     def run(self) -> RunLog:
-        """Drive the backend until success, a limit, or its end; returns the :class:`RunLog`.
+        """Drive the backend until success (or the last phase's end), a limit, a stop, or its end.
 
-        Torch runs single-threaded meanwhile (restored afterwards): the filter's tensors
-        are tiny, and waking a second OpenMP thread costs milliseconds on a loaded machine.
+        Returns the :class:`RunLog`. Whatever happens (an exception in :meth:`control`
+        included), the last command sent is a zero wrench. A :meth:`stop` before or
+        during the run ends it at the next tick. Torch runs single-threaded meanwhile
+        (restored afterwards): the filter's tensors are tiny, and waking a second OpenMP
+        thread costs milliseconds on a loaded machine.
         """
         backend = self.backend
         period = float(backend.control_period)
         has_success = callable(getattr(backend, "success", None))
         self.reset()
-        reason = "backend ended"
-        with single_threaded_torch():
-            while backend.tick():
-                reading = backend.read()
-                command, violation = self.control(reading, period)
-                backend.send(command)
-                if violation:
-                    reason = violation
-                    break
-                if has_success and self.succeeded(reading.time, backend.success()):
-                    reason = "success"
-                    break
-        backend.send(np.zeros(6))
-        return self.log(reason, bool(backend.success()) if has_success else None)
+        ending: tuple[Ending, str] | None = None
+        try:
+            with single_threaded_torch():
+                while self._stop_request is None and backend.tick():
+                    reading = backend.read()
+                    command, violation = self.control(reading, period)
+                    backend.send(command)
+                    if violation:
+                        ending = self._limit_stop
+                        break
+                    if has_success and self.succeeded(reading.time, backend.success()):
+                        ending = (Ending.GOAL, "success")
+                        break
+                    finished = None if has_success else self.finished(period)
+                    if finished:
+                        ending = (Ending.LAST_PHASE, finished)
+                        break
+        finally:
+            backend.send(np.zeros(6))
+        if ending is None and self._stop_request is not None:
+            ending = (Ending.STOPPED, self._stop_request)
+        if ending is None:
+            ending = getattr(backend, "ending", None) or (Ending.ENDED, "backend ended")
+        return self.log(ending[1], bool(backend.success()) if has_success else None, ending[0])
 
 
 @contextmanager

@@ -182,7 +182,7 @@ def test_a_controller_restart_is_followed_after_max_misses_cycles_of_older_datag
 
 
 def test_datagrams_from_another_host_are_ignored_when_the_controller_is_named():
-    with make_backend(controller_host="127.0.0.2", timeout=0.2) as backend:
+    with make_backend(peer="127.0.0.2", timeout=0.2) as backend:
         controller = HandController(backend)  # sends from 127.0.0.1
         try:
             ticked, answer = exchange(backend, controller, [commanding_measurement(1).encode()])
@@ -398,12 +398,12 @@ def test_silent_controller_stops_force_within_max_misses_cycles_and_recovers():
 
 
 def test_fake_runs_from_the_command_line():
-    with make_backend(timeout=5.0) as backend:
+    with make_backend(timeout=15.0) as backend:
         process = subprocess.Popen(
             [sys.executable, "-m", "robot.fri.fake", "--port", str(backend.address[1]), "--cycle", "0.01",
              "--cycles", "30"], stdout=subprocess.PIPE, text=True)
-        # The run ends when the fake falls silent: the backend's own timeout, 5 s for the fake
-        # to start, then 2 s. (Stopping the backend when the fake exits raced with a main
+        # The run ends when the fake falls silent: the backend's own timeout, 15 s for the fake
+        # to start (its imports take 5 s and more on a machine loaded by other jobs), then 2 s. (Stopping the backend when the fake exits raced with a main
         # thread that a loaded machine had not yet scheduled: the queued measurements were
         # never read.)
         ticks = 0

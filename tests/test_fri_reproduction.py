@@ -1,22 +1,42 @@
-"""The valley reproduction driven over FRI (real UDP on loopback) against the fake controller."""
+"""The valley reproduction over FRI (real UDP on loopback) against the fake controller.
 
+Every run is ``phasemodels reproduce MODEL --fri PORT --fri-bind 127.0.0.1 --out run.csv``
+in a subprocess, with the command's default options otherwise (the held-out check of
+a real robot's setup), against a fake KRC in this process that drives the simulated
+valley in real time (10 ms cycles).
+"""
+
+import os
+import signal
 import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import inference
 import phasemodels as pm
 import robot
+from phasemodels.modelfile import save_model
+from robot.backend import RobotReading
+from robot.commands import EXIT_STATUS, attach_primitives
 from robot.evaluation import identifiable_options
-from robot.fri import FRIBackend
-from robot.fri.fake import FakeController, Faults
+from robot.fri.fake import FakeController, Faults, Replayer
+from robot.primitives import primitives_from_dict
 from robot.safety import SafetyLimits
+from robot.sequencer import single_threaded_torch
 from robot.sim import Valley, simulate_demonstrations
 
 pytestmark = pytest.mark.slow
 
+ROOT = str(Path(__file__).resolve().parents[1])
 START_OFFSET = np.array([0.01, -0.01, 0.005])  # a start the demonstrations never had
+START = Valley.default_start("left") + START_OFFSET
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +44,13 @@ def learned():
     demos = simulate_demonstrations("valley", 2, 0)
     model = pm.InputDrivenARHMM(3, **identifiable_options("valley"))
     inference.fit_em(model, demos, restarts=2, seed=0)
-    return model, robot.learn_primitives(model, demos)
+    return model, attach_primitives(model, demos)
+
+
+@pytest.fixture(scope="module")
+def model_file(learned, tmp_path_factory):
+    model, extras = learned
+    return save_model(model, tmp_path_factory.mktemp("fri") / "valley.safetensors", extras=extras)
 
 
 def free_port():
@@ -33,21 +59,162 @@ def free_port():
         return probe.getsockname()[1]
 
 
-@pytest.mark.parametrize("faults", [Faults(), Faults(drop=0.05, corrupt=0.01)], ids=["clean", "5% dropped, 1% corrupted"])
-def test_valley_reproduction_over_fri_reaches_the_goal_as_in_the_simulator(learned, faults):
-    model, primitives = learned
-    start = Valley.default_start("left") + START_OFFSET
-    limits = SafetyLimits(max_time=8.0)
-    direct = robot.Sequencer(model, primitives, Valley(start, seed=3), limits).run()
-    assert direct.success
+class Tampered:
+    """The valley plant, whose reading at one cycle the fake reports altered (x = 1e6 m)."""
 
-    plant = Valley(start, seed=3, time_limit=20.0)
+    def __init__(self, plant, cycle: int) -> None:
+        self.plant, self.cycle, self.ticks = plant, cycle, 0
+        self.control_period = plant.control_period
+
+    def tick(self) -> bool:
+        self.ticks += 1
+        return self.plant.tick()
+
+    def read(self) -> RobotReading:
+        reading = self.plant.read()
+        if self.ticks != self.cycle:
+            return reading
+        return RobotReading(reading.time, np.array([1e6, *reading.position[1:]]), reading.orientation, reading.wrench)
+
+    def send(self, wrench) -> None:
+        self.plant.send(wrench)
+
+    def close(self) -> None:
+        self.plant.close()
+
+
+def reproduce(model_file, out, plant, *, faults=Faults(), listeners=(), during=None, timeout=60.0):
+    """Run ``phasemodels reproduce --fri`` against a fake driving ``plant``; ``during(process, fake)`` meanwhile.
+
+    Returns ``(process, stdout, stderr, fake, ended)``: the fake is started once the command
+    listens and stopped after the command has exited; ``ended`` is when the command's
+    summary line (printed, flushed, once the run has ended and its log is written) arrived.
+    Interpreter shutdown after it (a second with torch loaded on a busy machine) is not
+    part of the run.
+    """
     port = free_port()
-    with FRIBackend(port=port, host="127.0.0.1", timeout=1.0) as backend:
-        fake = FakeController(plant, ("127.0.0.1", port), cycle=plant.control_period,
-                              measurement_faults=faults, command_faults=faults, seed=1)
-        with fake:
-            log = robot.Sequencer(model, primitives, backend, limits).run()
-    assert plant.success(), log.stop_reason
+    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
+    fake = FakeController(plant, ("127.0.0.1", port), cycle=plant.control_period, measurement_faults=faults,
+                          command_faults=faults, seed=1, listeners=[listener(("127.0.0.1", port)) for listener in listeners])
+    lines = []
+    with subprocess.Popen(
+        [sys.executable, "-m", "phasemodels.cli", "reproduce", str(model_file), "--fri", str(port),
+         "--fri-bind", "127.0.0.1", "--out", str(out)],
+        env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    ) as process:
+        try:
+            assert "listening" in process.stdout.readline()
+            reader = threading.Thread(target=lambda: lines.extend((line, time.perf_counter()) for line in process.stdout))
+            reader.start()
+            # The fake steps the simulator's tiny tensors: one torch thread, as the sequencer does, or
+            # OpenMP's second thread costs milliseconds of every 10 ms cycle on a loaded machine.
+            with single_threaded_torch(), fake:
+                if during is not None:
+                    during(process, fake)
+                process.wait(timeout)
+            reader.join()
+            stderr = process.stderr.read()
+        finally:
+            process.kill()
+    return process, "".join(line for line, _ in lines), stderr, fake, lines[-1][1] if lines else None
+
+
+def answers(run: pd.DataFrame) -> int:
+    """The commands a run sent: one per tick (row), and the final hold if the last tick's command pushed."""
+    pushed = run[[column for column in run if column.startswith("commanded_")]].iloc[-1].any()
+    return len(run) + int(pushed)
+
+
+def wait_for(condition, timeout=20.0):
+    end = time.perf_counter() + timeout
+    while not condition():
+        assert time.perf_counter() < end, "timed out"
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("faults", [Faults(), Faults(drop=0.05, corrupt=0.01)], ids=["clean", "5% dropped, 1% corrupted"])
+def test_valley_reproduction_over_fri_reaches_the_goal_with_default_options(learned, model_file, tmp_path, faults):
+    model, extras = learned
+    if faults == Faults():  # the start is one the simulator's own run reaches the goal from
+        primitives = primitives_from_dict(extras["primitives"])
+        assert robot.Sequencer(model, primitives, Valley(START, seed=3), SafetyLimits(max_time=8.0)).run().success
+
+    plant = Valley(START, seed=3, time_limit=20.0)
+    process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant, faults=faults)
+    assert process.returncode == EXIT_STATUS["last phase"] == 0, stdout + stderr
+    assert "last phase ended" in stdout and plant.success()
     # Commands answer only intact measurements: every corrupted one was rejected.
-    assert backend.stats.malformed == fake.stats.corrupted
+    assert fake.stats.foreign == 0 and all(record.answers_intact for record in fake.commands)
+    run = pd.read_csv(tmp_path / "run.csv")
+    assert 1.5 < run["time"].iloc[-1] < 8.0  # the simulator reaches the goal after ~3 s
+    if faults == Faults():  # the last command holds (the lossy link may drop that one)
+        assert not fake.commands[-1].command.add_tcp_ft.any()
+
+
+def test_a_forger_replaying_measurements_is_ignored_and_never_answered(model_file, tmp_path):
+    forgers = []
+
+    def forger(address):
+        forgers.append(Replayer(address, host="127.0.0.2"))
+        return forgers[0]
+
+    plant = Valley(START, seed=3, time_limit=20.0)
+    process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant, listeners=[forger])
+    try:
+        assert process.returncode == 0, stdout + stderr
+        assert plant.success() and forgers[0].sent > 100
+        assert forgers[0].received() == []  # not one command went to the forger
+        # Every answer went to the fake and answered one of its own measurements.
+        assert fake.stats.foreign == 0 and fake.stats.commands == answers(pd.read_csv(tmp_path / "run.csv"))
+    finally:
+        forgers[0].close()
+
+
+def test_an_implausible_pose_is_answered_by_a_hold_at_the_last_plausible_frame(model_file, tmp_path):
+    plant = Tampered(Valley(START, seed=3, time_limit=20.0), cycle=60)
+    process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant)
+    assert process.returncode == EXIT_STATUS["safety"] == 1, stdout + stderr
+    assert "workspace limit" in stdout
+    bad = next(record for record in fake.measurements.values() if record.frame[0, 3] == 1e6)
+    answers = [record.command for record in fake.commands if record.command.refl_seq == bad.seq]
+    assert len(answers) == 1 and not answers[0].add_tcp_ft.any()
+    previous = fake.measurements[bad.seq - 1].frame
+    np.testing.assert_array_equal(answers[0].cart_pos, previous.astype(np.float32))
+    assert all(record.command.refl_seq <= bad.seq for record in fake.commands)  # nothing after it
+    run = pd.read_csv(tmp_path / "run.csv")
+    assert run["x"].iloc[-1] == 1e6 and not run.iloc[-1][[c for c in run if c.startswith("commanded_")]].any()
+    assert (run["x"].iloc[:-1].abs() < 1).all()
+
+
+def test_silence_ends_the_run_with_its_status_within_one_and_a_half_timeouts(model_file, tmp_path):
+    plant = Valley(START, seed=3, time_limit=20.0)
+
+    def fall_silent(process, fake):
+        wait_for(lambda: fake.stats.on_time >= 50)
+        fake.silence(60.0)
+
+    process, stdout, stderr, fake, ended = reproduce(model_file, tmp_path / "run.csv", plant, during=fall_silent)
+    last = max(record.sent_at for record in fake.measurements.values() if record.sent_at is not None)
+    assert process.returncode == EXIT_STATUS["silence"] == 3, stdout + stderr
+    assert "link silent" in stdout
+    assert ended - last < 1.5 * 1.0  # the default --timeout is 1 s
+    assert len(pd.read_csv(tmp_path / "run.csv")) >= 50
+
+
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_a_signal_holds_writes_the_run_log_and_exits_with_its_status(model_file, tmp_path, name):
+    plant = Valley(START, seed=3, time_limit=20.0)
+
+    def interrupt(process, fake):
+        wait_for(lambda: sum(record.applied and record.command.add_tcp_ft.any() for record in list(fake.commands)) >= 30)
+        process.send_signal(getattr(signal, name))
+
+    process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant, during=interrupt)
+    assert process.returncode == EXIT_STATUS[name], stdout + stderr
+    # One line says so; a loaded machine may add the client's warnings of cycles it missed.
+    reports = [line for line in stderr.splitlines() if line.startswith("phasemodels reproduce:")]
+    assert len(reports) == 1 and f"stopped by {name}" in reports[0] and "Traceback" not in stderr
+    assert not fake.commands[-1].command.add_tcp_ft.any()  # the last command holds
+    run = pd.read_csv(tmp_path / "run.csv")
+    assert not run.isna().any().any() and len(run) >= 30
+    assert fake.stats.commands == answers(run)

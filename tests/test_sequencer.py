@@ -13,7 +13,8 @@ import robot
 from phasemodels.io import load_demonstration
 from phasemodels.modelfile import save_model
 from phasemodels import cli
-from robot.commands import add_reproduce_arguments, attach_primitives, run_reproduce
+from robot.backend import Ending
+from robot.commands import EXIT_STATUS, add_reproduce_arguments, attach_primitives, run_reproduce
 from robot.fast_filter import FastPhaseFilter
 from robot.sequencer import PhaseDecider
 from robot.sim import ValleyScene, simulate_demonstrations
@@ -160,6 +161,111 @@ def test_speed_limit_measures_over_the_time_between_readings(valley_model):
     assert sequencer.control(too_fast, period)[1].startswith("speed limit: 0.600")
 
 
+def reading_at(time, position, wrench=np.zeros(6)):
+    return robot.RobotReading(time, np.asarray(position, dtype=float), np.array([0.0, 0.0, 0.0, 1.0]), wrench)
+
+
+@pytest.mark.parametrize(
+    "position, wrench, reason",
+    [([1e6, 0.05, 0.12], np.zeros(6), "workspace limit"), (None, np.array([1e6, 0, 0, 0, 0, 0]), "peak force limit"),
+     (None, np.array([0, 0, np.nan, 0, 0, 0]), "implausible measurement: non-finite")],
+    ids=["x=1e6", "1e6 N", "NaN"],
+)
+def test_an_implausible_reading_never_reaches_the_filter(valley_model, position, wrench, reason):
+    _, model, primitives = valley_model
+    start = ValleyScene().default_start("left")
+    sequencer = robot.Sequencer(model, primitives, None, robot.SafetyLimits.box(start, start, 0.1))
+    for tick in range(3):
+        assert sequencer.control(reading_at(0.01 * tick, start), 0.01)[1] is None
+    log_likelihood = sequencer.filter.log_likelihood
+    command, stop = sequencer.control(reading_at(0.03, start if position is None else position, wrench), 0.01)
+    assert stop.startswith(reason) and not command.any()
+    assert sequencer.filter.log_likelihood == log_likelihood  # not fed to the filter
+    log = sequencer.log(stop, None)
+    assert log.ending is Ending.SAFETY and len(log.time) == 4  # logged, with the zero command
+    np.testing.assert_array_equal(log.probabilities[-1], log.probabilities[-2])
+
+
+class Broken:
+    """A valley whose fifth reading has a wrench of the wrong shape, so that ``control`` raises."""
+
+    def __init__(self) -> None:
+        self.valley = robot.sim.Valley(side="left", seed=1)
+        self.control_period = self.valley.control_period
+        self.ticks = 0
+
+    def tick(self) -> bool:
+        self.ticks += 1
+        return self.valley.tick()
+
+    def read(self):
+        reading = self.valley.read()
+        return reading if self.ticks < 5 else reading_at(reading.time, reading.position, np.zeros(2))
+
+    def send(self, wrench) -> None:
+        self.valley.send(wrench)
+
+    def close(self) -> None:
+        self.valley.close()
+
+
+def test_run_sends_a_zero_wrench_whatever_control_raises(valley_model):
+    _, model, primitives = valley_model
+    backend = Broken()
+    sequencer = robot.Sequencer(model, primitives, backend)
+    with pytest.raises(ValueError, match="broadcast"):
+        sequencer.run()
+    assert backend.ticks == 5 and np.abs(sequencer.log("error", None).commanded[-1]).sum() > 0  # it was pushing
+    np.testing.assert_array_equal(backend.valley._command.numpy()[0], np.zeros(6))  # what the robot holds now
+
+
+class WithoutSuccessTest(Broken):
+    """A valley that does not tell the sequencer when it succeeded (as FRI cannot)."""
+
+    def read(self):
+        return self.valley.read()
+
+
+def test_without_a_success_test_the_run_ends_with_the_last_phase(valley_model):
+    demos, model, primitives = valley_model
+    goal = attach_primitives(model, demos)["goal"]
+    backend = WithoutSuccessTest()
+    log = robot.Sequencer(model, primitives, backend, robot.SafetyLimits(max_time=8.0), goal=goal).run()
+    assert log.ending is Ending.LAST_PHASE and log.stop_reason == "last phase ended: reached the demonstrations' end"
+    assert backend.valley.success()  # the simulator's own test held on the way
+    last = log.info["phase_order"][-1]
+    assert log.phase[-1] == last
+    # Stopped at the tick it came within the 2 mm tolerance of the goal along the last primitive's direction.
+    progress = (log.position - goal) @ primitives[last].direction
+    assert progress[-1] >= -0.002 and (progress[:-1] < -0.002).all()
+
+
+def test_a_stop_before_the_run_ends_it_at_once(valley_model):
+    _, model, primitives = valley_model
+    sequencer = robot.Sequencer(model, primitives, robot.sim.Valley(side="left"))
+    sequencer.stop("stopped by test")
+    log = sequencer.run()
+    assert log.ending is Ending.STOPPED and log.stop_reason == "stopped by test" and len(log.time) == 0
+
+
+def test_the_model_file_carries_the_workspace_and_an_older_one_runs_without_with_a_warning(
+        valley_model, model_files, tmp_path, capsys):
+    demos, model, _ = valley_model
+    extras = attach_primitives(model, demos)
+    positions = np.concatenate([demo.state[:, :3] for demo in demos])
+    np.testing.assert_array_equal(extras["workspace"]["low"], positions.min(axis=0))
+    np.testing.assert_array_equal(extras["workspace"]["high"], positions.max(axis=0))
+    older = save_model(model, tmp_path / "older.safetensors", extras={"primitives": extras["primitives"]})
+    args = reproduce_args(str(older), "--task", "valley", "--max-time", "0.1", "--out", str(tmp_path / "run.csv"))
+    with pytest.warns(UserWarning, match="no workspace"):
+        assert run_reproduce(args) == EXIT_STATUS["time"]
+    # With the box, a start outside it (0.1 m beyond the demonstrations' x range) is a safety stop.
+    outside = f"{positions[:, 0].max() + 0.11},0.1,0.1"
+    args = reproduce_args(str(model_files[0]), "--task", "valley", "--start", outside, "--out", str(tmp_path / "box.csv"))
+    assert run_reproduce(args) == EXIT_STATUS["safety"] == 1
+    assert "workspace limit" in capsys.readouterr().out
+
+
 def test_run_log_has_the_demonstration_columns_and_reads_back(valley_model, tmp_path):
     _, model, primitives = valley_model
     log = robot.Sequencer(model, primitives, robot.sim.Valley(side="right"), robot.SafetyLimits(max_time=0.5)).run()
@@ -201,7 +307,7 @@ def model_files(valley_model, tmp_path_factory):
 def test_reproduce_command_writes_a_run_log(model_files, tmp_path, capsys):
     out = tmp_path / "run.csv"
     args = reproduce_args(str(model_files[0]), "--task", "valley", "--side", "left", "--max-time", "0.4", "--out", str(out))
-    assert run_reproduce(args) == 1  # the time limit ended it before the goal
+    assert run_reproduce(args) == EXIT_STATUS["time"] == 4  # the time limit ended it before the goal
     # Ticks at 0.01 .. 0.42 s: 0.41 s after the first tick is the first past the 0.4 s limit.
     assert len(pd.read_csv(out)) == 42 and "time limit" in capsys.readouterr().out
 
@@ -217,3 +323,20 @@ def test_reproduce_command_rejects_bad_input(model_files, tmp_path, capsys, prob
     error = capsys.readouterr().err
     assert status == 2 and error.count("\n") == 1 and error.startswith("phasemodels reproduce: error:")
     assert out.read_text() == "keep me" if problem == "existing output" else not out.exists()
+
+
+def test_reproduce_help_lists_every_exit_status(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["reproduce", "--help"])
+    help_text = capsys.readouterr().out
+    assert exit_info.value.code == 0 and "exit status:" in help_text
+    for status in set(EXIT_STATUS.values()) | {2}:
+        assert f"\n  {status} " in help_text, status
+
+
+@pytest.mark.parametrize("argument", [["--fri", "70000"], ["--fri", "1", "--fri-peer", "300.1.2.3"],
+                                      ["--fri", "1", "--timeout", "0"], ["--task", "valley", "--workspace-margin", "-1"]])
+def test_reproduce_rejects_bad_fri_and_limit_arguments(model_files, tmp_path, capsys, argument):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["reproduce", str(model_files[0]), *argument, "--out", str(tmp_path / "run.csv")])
+    assert exit_info.value.code == 2 and "Traceback" not in capsys.readouterr().err

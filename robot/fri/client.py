@@ -8,8 +8,13 @@ stiffness and the configured damping; the project's primitive ``F = K (x* - x)``
 is sent as the additional TCP wrench, and the commanded frame always mirrors the
 measured one so that switching to command mode and holding are bumpless.
 
-Safety rules (the client never trusts the link):
+Safety rules (the client never trusts the link, nor anyone else on the network):
 
+- The client binds the interface and port it is given and talks to one controller:
+  the ``peer`` it was given, or else the source ``(host, port)`` of the first valid
+  measurement, which it locks onto (logged once). Datagrams from any other source
+  are counted (``stats.foreign``) and ignored; commands go to the controller only.
+  Without ``peer`` whoever sends first is the controller: on a shared network give it.
 - A malformed datagram (size, id, length field, non-finite value) is counted and
   never answered; so are duplicated and late (older sequence number) ones.
 - The wrench is passed on only while the interface is in CMD, quality is at least
@@ -22,6 +27,20 @@ Safety rules (the client never trusts the link):
 - A controller that restarted its counter (only older datagrams for ``max_misses``
   cycles) is followed from its next datagram, with force disabled as above.
 - The wrench is clamped to ``max_force`` (norm of the force) and ``max_torque``.
+- With ``limits``, every accepted measurement passes
+  :meth:`robot.safety.SafetyLimits.implausible` (finite, inside the workspace box, no
+  jump faster than the speed limit, force and torque below their peak limits) before
+  anyone can act on it. An implausible one is answered at once, in its own cycle, by
+  a hold that mirrors the last *plausible* frame (never the implausible one; with no
+  plausible frame yet it is not answered at all), and the link ends as a safety stop:
+  ``tick`` hands that measurement out once, so the caller sees why, and then returns
+  ``False`` with ``ending`` saying so. One sample is enough: FRI's datagrams pass the
+  UDP checksum and the decoder's checks, so an implausible one means a broken sensor,
+  a broken controller or a forged sender, and none of them is safe to follow for a
+  few cycles more while counting.
+- ``close`` leaves the arm holding: if the last command carried a wrench, it first
+  answers the next measurement (waiting at most ``max_misses + 1`` cycles, and 0.2 s) with a hold
+  (not after a silence: no measurement is coming; the KRC leaves command mode itself).
 """
 
 from __future__ import annotations
@@ -35,7 +54,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robot.backend import RobotReading
+from robot.backend import Ending, RobotReading
 from robot.fri.datagrams import (
     CARTESIAN_IMPEDANCE_FLAGS,
     SEQUENCE_MODULUS,
@@ -50,10 +69,14 @@ from robot.fri.datagrams import (
     wrench_from_fri,
     wrench_to_fri,
 )
+from robot.safety import SafetyLimits
 
 DEFAULT_PORT = 49938
 _RECEIVE_BUFFER = 2048
 _POLL_INTERVAL = 0.02
+# Longest wait of close() for a measurement to answer with the final hold: at least two cycles of
+# the slowest FRI rate (100 ms), twenty of the usual 10 ms.
+_FINAL_HOLD_WAIT = 0.2
 
 logger = logging.getLogger(__name__)
 
@@ -79,7 +102,8 @@ class LinkStats:
         clamped: wrenches reduced to the force/torque limits.
         send_errors: ``sendto`` failures.
         unanswerable_sends: ``send`` calls with no unanswered measurement.
-        foreign: datagrams from a host other than ``controller_host`` (ignored).
+        foreign: datagrams from a source other than the controller (ignored).
+        implausible: measurements that failed the plausibility checks (at most one: it ends the link).
     """
 
     received: int = 0
@@ -98,6 +122,7 @@ class LinkStats:
     send_errors: int = 0
     unanswerable_sends: int = 0
     foreign: int = 0
+    implausible: int = 0
     malformed_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -118,12 +143,18 @@ class FRIBackend:
         min_quality: least ``FriQuality`` at which the wrench is passed on.
         nominal_period: control period assumed until the first measurement states it, s.
         first_sequence: the client's counter before its first command (the first one sends +1).
-        controller_host: if given, datagrams from any other IP address are ignored (counted as foreign).
+        peer: the controller's address: a host (IP address; any source port, locked at the
+            first valid measurement) or ``(host, port)``; ``None`` locks onto the source of
+            the first valid measurement.
+        limits: plausibility limits every measurement must pass (see the module docstring);
+            ``None`` checks only what the decoder checks.
 
     Attributes:
         krl_real, krl_int, krl_bool: ``(16,)``, ``(16,)`` and a 16-bit mask sent in every command
             (KRL ``$FRI_FRM_REA/INT/BOOL``); the controller's side is in ``measurement``.
         stats: a ``LinkStats`` of everything seen so far.
+        ending: ``(Ending, sentence)`` when the last ``tick`` returned ``False`` (silence, ``stop()``,
+            ``close()``), or since an implausible measurement (which ends the link for good), else ``None``.
     """
 
     def __init__(
@@ -139,7 +170,8 @@ class FRIBackend:
         min_quality: int = FriQuality.GOOD,
         nominal_period: float = 0.01,
         first_sequence: int = 0,
-        controller_host: str | None = None,
+        peer: str | tuple[str, int] | None = None,
+        limits: SafetyLimits | None = None,
     ) -> None:
         try:
             damping = np.broadcast_to(np.asarray(cart_damping, dtype=np.float64), (6,)).copy()
@@ -172,7 +204,10 @@ class FRIBackend:
         self.stats = LinkStats()
         self._nominal_period = nominal_period
         self._sequence = first_sequence
-        self.controller_host = controller_host
+        self.limits = limits
+        self.ending: tuple[Ending, str] | None = None
+        self._peer: tuple[str, int] | None = tuple(peer) if isinstance(peer, (tuple, list)) else None
+        self._peer_host: str | None = peer if isinstance(peer, str) else (None if self._peer is None else self._peer[0])
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._socket.bind((host, port))
@@ -183,8 +218,9 @@ class FRIBackend:
         self._stop = threading.Event()
         self._closed = False
         self._measurement: MeasurementDatagram | None = None
-        self._source: tuple[str, int] | None = None
+        self._plausible: tuple[MeasurementDatagram, RobotReading] | None = None
         self._pending = False
+        self._owes_hold = False
         self._newest_seq: int | None = None
         self._late_since_accept = 0
         self._last_accept_time: float | None = None
@@ -203,8 +239,13 @@ class FRIBackend:
         return self._measurement.desired_msr_sample_time
 
     def tick(self) -> bool:
-        """Wait for the next valid measurement; ``False`` after ``timeout`` s of silence or ``stop()``."""
+        """Wait for the next valid measurement; ``False`` after ``timeout`` s of silence, ``stop()``,
+        ``close()`` or an implausible measurement (see ``ending``)."""
+        if self.ending is not None and self.ending[0] is Ending.SAFETY:
+            return False  # an implausible measurement ended the link for good
+        self.ending = None
         if self._closed:
+            self.ending = (Ending.ENDED, "FRI client closed")
             return False
         start = time.perf_counter()
         deadline = start + self.timeout
@@ -212,6 +253,7 @@ class FRIBackend:
             now = time.perf_counter()
             if now >= deadline:
                 self._lose_link(f"no valid measurement for {self.timeout:g} s")
+                self.ending = (Ending.SILENCE, f"link silent: no valid measurement for {self.timeout:g} s")
                 return False
             silence_limit = None
             if self._last_accept_time is not None:
@@ -223,19 +265,14 @@ class FRIBackend:
             readable, _, _ = select.select([self._socket], [], [], min(wake - now, _POLL_INTERVAL))
             if readable and self._receive_all():
                 return True
+        self.ending = (Ending.STOPPED, "stopped")
         return False
 
     def read(self) -> RobotReading:
         """The latest accepted measurement: measured frame, estimated external TCP wrench, interface time."""
         if self._measurement is None:
             raise RuntimeError("FRIBackend.read: no measurement yet; call tick() first")
-        position, orientation = frame_to_pose(self._measurement.msr_cart_pos)
-        return RobotReading(
-            time=self._measurement.timestamp - self._first_timestamp,
-            position=position,
-            orientation=orientation,
-            wrench=wrench_from_fri(self._measurement.est_ext_tcp_ft),
-        )
+        return self._reading(self._measurement)
 
     def send(self, wrench: np.ndarray) -> None:
         """Answer the latest measurement with ``wrench`` ``(6,)`` (fx, fy, fz, tx, ty, tz) as addTcpFT.
@@ -262,8 +299,13 @@ class FRIBackend:
             raise ValueError(f"FRIBackend.send: non-finite wrench {wrench}; answered with a hold")
 
     def close(self) -> None:
-        """Release the UDP socket; ``tick`` returns ``False`` afterwards."""
-        if not self._closed:
+        """Leave the arm holding (see the module docstring), release the UDP socket; ``tick`` returns ``False`` afterwards."""
+        if self._closed:
+            return
+        try:
+            if self._owes_hold and (self.ending is None or self.ending[0] is not Ending.SILENCE):
+                self._final_hold()
+        finally:
             self._closed = True
             self._stop.set()
             self._socket.close()
@@ -278,6 +320,11 @@ class FRIBackend:
     def address(self) -> tuple[str, int]:
         """The bound ``(host, port)``."""
         return self._socket.getsockname()
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        """The controller's ``(host, port)``: given, or locked onto; ``None`` before the first valid measurement."""
+        return self._peer
 
     @property
     def measurement(self) -> MeasurementDatagram | None:
@@ -324,7 +371,7 @@ class FRIBackend:
             except OSError:  # e.g. ICMP port unreachable reported on Linux; nothing to read
                 break
             self.stats.received += 1
-            if self.controller_host is not None and source[0] != self.controller_host:
+            if not self._from_controller(source):
                 self.stats.foreign += 1
                 continue
             try:
@@ -334,7 +381,10 @@ class FRIBackend:
                 reason = str(error)
                 self.stats.malformed_reasons[reason] = self.stats.malformed_reasons.get(reason, 0) + 1
                 continue
-            reference = candidate[0].send_seq if candidate is not None else self._newest_seq
+            if self._peer is None:
+                self._peer = source
+                logger.info("FRI: locked onto the controller at %s:%d", *source)
+            reference = candidate.send_seq if candidate is not None else self._newest_seq
             if reference is not None:
                 distance = sequence_distance(measurement.send_seq, reference)
                 if distance == 0:
@@ -346,14 +396,29 @@ class FRIBackend:
                     continue
             if candidate is not None:
                 skipped += 1
-            candidate = (measurement, source)
+            candidate = measurement
         if candidate is None:
             return False
         self.stats.skipped += skipped
-        self._accept(*candidate, skipped)
+        self._accept(candidate, skipped)
         return True
 
-    def _accept(self, measurement: MeasurementDatagram, source: tuple[str, int], skipped: int) -> None:
+    def _from_controller(self, source: tuple[str, int]) -> bool:
+        """Whether a datagram from ``source`` may be the controller's."""
+        if self._peer is not None:
+            return tuple(source) == self._peer
+        return self._peer_host is None or source[0] == self._peer_host
+
+    def _reading(self, measurement: MeasurementDatagram) -> RobotReading:
+        position, orientation = frame_to_pose(measurement.msr_cart_pos)
+        return RobotReading(
+            time=measurement.timestamp - self._first_timestamp,
+            position=position,
+            orientation=orientation,
+            wrench=wrench_from_fri(measurement.est_ext_tcp_ft),
+        )
+
+    def _accept(self, measurement: MeasurementDatagram, skipped: int) -> None:
         """Make ``measurement`` the one to answer and update the link health."""
         gap = 0 if self._newest_seq is None else sequence_distance(measurement.send_seq, self._newest_seq) - 1
         self.stats.missed += gap - skipped
@@ -361,7 +426,6 @@ class FRIBackend:
         if self._first_timestamp is None:
             self._first_timestamp = measurement.timestamp
         self._measurement = measurement
-        self._source = source
         self._pending = True
         self._newest_seq = measurement.send_seq
         self._late_since_accept = 0
@@ -374,6 +438,41 @@ class FRIBackend:
         if not self._force_enabled and self._healthy_run >= self.recovery_cycles:
             self._force_enabled = True
             logger.info("FRI link healthy for %d cycles: force enabled", self._healthy_run)
+        if self.limits is not None:
+            self._check_plausibility(measurement)
+
+    def _check_plausibility(self, measurement: MeasurementDatagram) -> None:
+        """Answer an implausible measurement at once with a hold at the last plausible frame; end the link."""
+        reading = self._reading(measurement)
+        previous = None if self._plausible is None else self._plausible[1]
+        problem = self.limits.implausible(reading, previous, self.control_period)
+        if problem is None:
+            self._plausible = (measurement, reading)
+            return
+        self.stats.implausible += 1
+        self._disable_force(problem)
+        logger.error("FRI: %s; holding at the last plausible frame and ending the run", problem)
+        if self._plausible is not None:
+            self._answer(np.zeros(6), self._plausible[0].msr_cart_pos)
+            self.stats.hold_commands += 1
+        self._pending = False
+        self.ending = (Ending.SAFETY, problem)
+
+    def _final_hold(self) -> None:
+        """Answer the next measurement with a hold, waiting at most ``max_misses + 1`` cycles and ``_FINAL_HOLD_WAIT``."""
+        deadline = time.perf_counter() + min((self.max_misses + 1) * self.control_period, _FINAL_HOLD_WAIT)
+        while not self._pending:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                logger.warning("FRI: no measurement came to answer with a final hold")
+                return
+            readable, _, _ = select.select([self._socket], [], [], remaining)
+            if readable:
+                self._receive_all()
+            if not self._owes_hold:  # an implausible measurement was answered with a hold meanwhile
+                return
+        self._answer(np.zeros(6))
+        self.stats.hold_commands += 1
 
     def _lose_link(self, reason: str) -> None:
         """Disable force; if only late datagrams came meanwhile, the controller restarted its counter: resync."""
@@ -407,9 +506,11 @@ class FRIBackend:
                 self.stats.clamped += 1
         return clamped
 
-    def _answer(self, wrench: np.ndarray) -> None:
-        """Send the command for the pending measurement: mirrored frame, ``wrench`` as addTcpFT."""
+    def _answer(self, wrench: np.ndarray, frame: np.ndarray | None = None) -> None:
+        """Send the command for the pending measurement to the controller: ``frame`` (default the
+        measured one, mirrored), ``wrench`` as addTcpFT."""
         self._pending = False
+        self._owes_hold = bool(np.any(wrench != 0))
         self._sequence = (self._sequence + 1) % SEQUENCE_MODULUS
         command = CommandDatagram(
             send_seq=self._sequence,
@@ -418,13 +519,13 @@ class FRIBackend:
             krl_int=self.krl_int,
             krl_bool=self.krl_bool,
             cmd_flags=int(CARTESIAN_IMPEDANCE_FLAGS),
-            cart_pos=self._measurement.msr_cart_pos,
+            cart_pos=self._measurement.msr_cart_pos if frame is None else frame,
             add_tcp_ft=wrench_to_fri(wrench),
             cart_stiffness=np.zeros(6),
             cart_damping=self.cart_damping,
         )
         try:
-            self._socket.sendto(command.encode(), self._source)
+            self._socket.sendto(command.encode(), self._peer)
             self.stats.commands += 1
         except OSError as error:
             self.stats.send_errors += 1

@@ -6,7 +6,8 @@ answer, applies the answer's addTcpFT to the plant only in CMD mode, and ticks t
 plant. The interface goes OFF -> MON -> CMD after a few cycles. Faults (drop,
 duplicate, corrupt, reorder, delay) are injected with seeded probabilities, and
 every datagram sent and command received is recorded so tests can check, e.g.,
-that each command answers a measurement that was sent intact.
+that each command answers a measurement that was sent intact. A :class:`Replayer`
+plays a forger elsewhere on the network.
 
 Run ``python -m robot.fri.fake --port 49938 --cycle 0.01`` to drive a client by
 hand with a ``PointMassPlant``; it prints its statistics as JSON when it ends.
@@ -22,6 +23,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -237,6 +239,8 @@ class FakeController:
         measurement_faults, command_faults: ``Faults`` for each direction.
         seed: seed of the fault generator.
         max_cycles: stop after this many cycles (``None``: until ``stop()`` or the plant's ``tick()`` is ``False``).
+        listeners: called with every measurement datagram sent on time and intact, after sending it
+            (e.g. a :class:`Replayer`).
 
     ``measurements`` keeps the latest record per sequence number (at most 65536),
     ``commands`` the latest ``max_records`` received commands.
@@ -261,6 +265,7 @@ class FakeController:
         seed: int = 0,
         max_cycles: int | None = None,
         max_records: int = 100_000,
+        listeners: Sequence[Callable[[bytes], None]] = (),
     ) -> None:
         if cycle <= 0 or off_cycles < 0 or monitor_cycles < 0 or not 0 <= start_seq < SEQUENCE_MODULUS:
             raise ValueError("FakeController: cycle must be > 0, state cycles >= 0, start_seq in [0, 65535]")
@@ -277,6 +282,7 @@ class FakeController:
         self.measurement_faults = measurement_faults
         self.command_faults = command_faults
         self.max_cycles = max_cycles
+        self.listeners = list(listeners)
         self.stats = FakeStats()
         self.measurements: dict[int, MeasurementRecord] = {}
         self.commands: deque[CommandRecord] = deque(maxlen=max_records)
@@ -429,6 +435,8 @@ class FakeController:
             self._held.append((cycle + faults.delay_cycles, data, replace(record, fault="delayed")))
         else:
             self._send(data, record)
+            for listener in self.listeners:
+                listener(data)
             if draw[4] < faults.duplicate:
                 self.stats.duplicated += 1
                 self._sendto(data)
@@ -502,6 +510,56 @@ class FakeController:
         else:
             self.stats.late += 1
         self.commands.append(command_record)
+
+
+class Replayer:
+    """A forger on another address: replays each measurement it is given with the next sequence number.
+
+    Pass it as a ``FakeController`` listener. Its copies reach the client just after the
+    real measurement and would be taken for the controller's next one by a client that
+    listens to anyone; whatever the client sends to the forger stays in its socket
+    (:meth:`received`).
+
+    Args:
+        client_address: where the client listens.
+        host: the forger's own address (Linux loopback accepts all of 127/8).
+    """
+
+    def __init__(self, client_address: tuple[str, int], host: str = "127.0.0.2") -> None:
+        self.client_address = client_address
+        self.sent = 0
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._socket.bind((host, 0))
+        self._socket.setblocking(False)
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The forger's ``(host, port)``."""
+        return self._socket.getsockname()
+
+    def __call__(self, data: bytes) -> None:
+        measurement = MeasurementDatagram.decode(data)
+        forged = replace(measurement, send_seq=(measurement.send_seq + 1) % SEQUENCE_MODULUS)
+        try:
+            self._socket.sendto(forged.encode(), self.client_address)
+            self.sent += 1
+        except OSError:  # the client's port is closed
+            pass
+
+    def received(self) -> list[bytes]:
+        """Every datagram that reached the forger so far."""
+        datagrams = []
+        while True:
+            try:
+                datagrams.append(self._socket.recv(_RECEIVE_BUFFER))
+            except (BlockingIOError, InterruptedError):
+                return datagrams
+            except OSError:  # ICMP errors from a closed client port
+                continue
+
+    def close(self) -> None:
+        """Release the socket."""
+        self._socket.close()
 
 
 def corrupt(data: bytes, layout: Layout, rng: np.random.Generator) -> bytes:
