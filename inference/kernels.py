@@ -585,3 +585,105 @@ def weighted_stacked_moments(regressors, inputs, targets, shift, weights, mask, 
                 for i2 in range(i, q):
                     out[c, k, i, i2] = sums[k, i, i2]
                     out[c, k, i2, i] = sums[k, i, i2]
+
+
+@numba.njit(inline="always")
+def _log_sum_exp(values, count):
+    """``log sum exp`` of the first ``count`` entries of ``values`` (-inf when all are -inf)."""
+    largest = -np.inf
+    for i in range(count):
+        largest = values[i] if values[i] > largest else largest
+    if largest == -np.inf:
+        return -np.inf
+    total = 0.0
+    for i in range(count):
+        total += math.exp(values[i] - largest)
+    return largest + math.log(total)
+
+
+@numba.njit(parallel=True, cache=_CACHE)
+def most_likely_paths(log_initial, log_transition, log_likelihood, lengths, paths, log_joint):
+    """Viterbi's max-product recursion in log space: ``paths (N, T)`` (-1 on padding) and ``log_joint (N,)``.
+
+    The same recursion as ``inference.messages.most_likely_path``: a state's best
+    predecessor is the first of the largest candidates.
+    """
+    num_chains, num_steps, num_states = log_likelihood.shape
+    for n in numba.prange(num_chains):
+        length = lengths[n]
+        back = np.zeros((max(length, 1), num_states), dtype=np.int64)
+        score = np.empty(num_states)
+        new = np.empty(num_states)
+        for j in range(num_states):
+            score[j] = log_initial[n, j] + log_likelihood[n, 0, j]
+        for t in range(1, length):
+            for j in range(num_states):
+                best, argbest = -np.inf, 0
+                for i in range(num_states):
+                    candidate = score[i] + log_transition[n, t - 1, i, j]
+                    if candidate > best:
+                        best, argbest = candidate, i
+                new[j] = best + log_likelihood[n, t, j]
+                back[t, j] = argbest
+            score[:] = new
+        best, state = -np.inf, 0
+        for j in range(num_states):
+            if score[j] > best:
+                best, state = score[j], j
+        log_joint[n] = best
+        paths[n, :] = -1
+        for t in range(length - 1, -1, -1):
+            paths[n, t] = state
+            state = back[t, state]
+
+
+@numba.njit(parallel=True, cache=_CACHE)
+def forward_filter(log_initial, log_transition, log_likelihood, log_early, has_early, lengths, predicted, filtered, log_norm):
+    """The online filter of ``inference.messages.forward_filter`` in log space, chain by chain.
+
+    Fills ``predicted`` and ``filtered (N, T, K)`` (probabilities) and ``log_norm (N,)``;
+    with ``has_early`` each step first conditions on ``log_early (N, T, K)``, the part of
+    its likelihood known before its outcome. Padded steps repeat the last filtered
+    probabilities, as the torch code does.
+    """
+    num_chains, num_steps, num_states = log_likelihood.shape
+    for n in numba.prange(num_chains):
+        length = lengths[n]
+        log_predicted = np.empty(num_states)
+        log_filtered = np.empty(num_states)
+        joint = np.empty(num_states)
+        norm = _log_sum_exp(log_initial[n], num_states)
+        for j in range(num_states):
+            log_predicted[j] = log_initial[n, j] - norm
+        total = 0.0
+        for t in range(num_steps):
+            valid = t < length
+            if t > 0:
+                for j in range(num_states):
+                    if valid:
+                        for i in range(num_states):
+                            joint[i] = log_filtered[i] + log_transition[n, t - 1, i, j]
+                        log_predicted[j] = _log_sum_exp(joint, num_states)
+                    else:
+                        log_predicted[j] = log_filtered[j]
+            increment = 0.0
+            if has_early:
+                for j in range(num_states):
+                    joint[j] = log_predicted[j] + log_early[n, t, j]
+                evidence = _log_sum_exp(joint, num_states)
+                for j in range(num_states):
+                    log_predicted[j] = joint[j] - evidence
+                increment += evidence
+            if valid or t == 0:  # the torch code takes the first step's update even for an empty chain
+                for j in range(num_states):
+                    late = log_likelihood[n, t, j] - log_early[n, t, j] if has_early else log_likelihood[n, t, j]
+                    joint[j] = log_predicted[j] + late
+                evidence = _log_sum_exp(joint, num_states)
+                for j in range(num_states):
+                    log_filtered[j] = joint[j] - evidence
+                if valid:
+                    total += increment + evidence
+            for j in range(num_states):
+                predicted[n, t, j] = math.exp(log_predicted[j])
+                filtered[n, t, j] = math.exp(log_filtered[j])
+        log_norm[n] = total

@@ -16,6 +16,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from .dispatch import use_compiled
 from .potentials import Filtered, HMMPotentials, Posterior
 
 
@@ -65,6 +66,8 @@ def forward_filter(potentials: HMMPotentials) -> Filtered:
     """
     potentials.validate()
     log_initial, log_transition, log_likelihood, mask, early = potentials
+    if use_compiled(mask.numel(), *(p for p in potentials if p is not None and p.dtype != torch.bool), looped=True):
+        return _kernel_forward_filter(potentials)
     late = log_likelihood if early is None else log_likelihood - early
     num_steps = log_likelihood.shape[1]
     predicted = torch.empty_like(log_likelihood)
@@ -109,6 +112,8 @@ def most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
     """
     potentials.validate()
     log_initial, log_transition, log_likelihood, mask, _ = potentials
+    if use_compiled(mask.numel(), log_initial, log_transition, log_likelihood, looped=True):
+        return _kernel_most_likely_path(potentials)
     num_chains, num_steps, num_states = log_likelihood.shape
     score = log_initial + log_likelihood[:, 0]
     backpointers = torch.zeros(num_chains, num_steps, num_states, dtype=torch.long, device=mask.device)
@@ -125,6 +130,37 @@ def most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
         paths[:, t] = state
         state = backpointers[:, t].gather(-1, state[:, None]).squeeze(-1)
     return torch.where(mask, paths, torch.full_like(paths, -1)), log_joint
+
+
+def _kernel_forward_filter(potentials: HMMPotentials) -> Filtered:
+    from .kernels import forward_filter, use_torch_threads
+
+    log_initial, log_transition, log_likelihood, mask = (p.detach().contiguous() for p in potentials[:4])
+    early = potentials.log_early_likelihood
+    early = log_likelihood.new_zeros(1, 1, 1) if early is None else early.detach().contiguous()
+    predicted, filtered = torch.empty_like(log_likelihood), torch.empty_like(log_likelihood)
+    log_norm = torch.empty_like(log_initial[:, 0])
+    use_torch_threads()
+    forward_filter(
+        log_initial.numpy(), log_transition.numpy(), log_likelihood.numpy(), early.numpy(),
+        potentials.log_early_likelihood is not None, mask.sum(-1).numpy(), predicted.numpy(), filtered.numpy(),
+        log_norm.numpy(),
+    )
+    return Filtered(log_norm, predicted, filtered, mask)
+
+
+def _kernel_most_likely_path(potentials: HMMPotentials) -> tuple[Tensor, Tensor]:
+    from .kernels import most_likely_paths, use_torch_threads
+
+    log_initial, log_transition, log_likelihood, mask = (p.detach().contiguous() for p in potentials[:4])
+    paths = torch.empty(mask.shape, dtype=torch.long)
+    log_joint = torch.empty_like(log_initial[:, 0])
+    use_torch_threads()
+    most_likely_paths(
+        log_initial.numpy(), log_transition.numpy(), log_likelihood.numpy(), mask.sum(-1).numpy(), paths.numpy(),
+        log_joint.numpy(),
+    )
+    return paths, log_joint
 
 
 def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:

@@ -182,3 +182,35 @@ def test_padded_regression_matches_the_regression_of_the_gathered_valid_steps():
     for value, reference, direct in zip(compiled, torch_path, gathered):
         torch.testing.assert_close(value, reference.detach(), rtol=1e-11, atol=1e-12)
         torch.testing.assert_close(value, direct, rtol=1e-11, atol=1e-12)
+
+
+def _chain_potentials(generator, early: bool, ordered: bool):
+    """Random potentials of four chains of different lengths (padding filled with garbage)."""
+    n, t, k = 4, 60, 4
+    log_transition = torch.log_softmax(3 * torch.randn(n, t - 1, k, k, generator=generator), -1)
+    if ordered:  # structural zeros: phases only move forward
+        log_transition = log_transition.masked_fill(~torch.ones(k, k, dtype=torch.bool).triu(), -torch.inf)
+        log_initial = torch.tensor([0.0, -torch.inf, -torch.inf, -torch.inf]).expand(n, k).clone()
+    else:
+        log_initial = torch.log_softmax(torch.randn(n, k, generator=generator), -1)
+    log_likelihood = 5 * torch.randn(n, t, k, generator=generator)
+    mask = torch.arange(t) < torch.tensor([60, 41, 2, 1])[:, None]
+    log_early = 2 * torch.randn(n, t, k, generator=generator) if early else None
+    return inference.HMMPotentials(log_initial, log_transition, log_likelihood, mask, log_early)
+
+
+@pytest.mark.parametrize("ordered", [False, True], ids=["dense", "ordered"])
+@pytest.mark.parametrize("early", [False, True], ids=["late", "early"])
+def test_filter_and_viterbi_kernels_match_torch(early, ordered):
+    potentials = _chain_potentials(torch.Generator().manual_seed(3 + 2 * early + ordered), early, ordered)
+    compiled_filter = inference.forward_filter(potentials)
+    compiled_paths, compiled_joint = inference.most_likely_path(potentials)
+    with dispatch.torch_only():
+        reference_filter = inference.forward_filter(potentials)
+        reference_paths, reference_joint = inference.most_likely_path(potentials)
+    # Both run the same recursions in float64 log space; they differ only in summation order.
+    for compiled, reference in zip(compiled_filter[:3], reference_filter[:3]):
+        torch.testing.assert_close(compiled, reference, rtol=0, atol=1e-12)
+    # Continuous random potentials have no ties, so the paths are exactly the same.
+    assert torch.equal(compiled_paths, reference_paths)
+    torch.testing.assert_close(compiled_joint, reference_joint, rtol=1e-14, atol=0)
