@@ -14,6 +14,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from phasemodels.files import write_atomically
+from robot.safety import SafetyLimits
 from robot.sequencer import RunLog
 
 __all__ = ["force_figure", "path_figure", "phase_figure", "write_summary"]
@@ -117,12 +118,13 @@ def write_summary(
         axes = "; ".join(np.array2string(axis, precision=2) for axis in primitive.compliant_axes) or "none"
         lines.append(f"| {primitive.phase} | {np.array2string(primitive.direction, precision=2)} | {primitive.speed:.3f} | {axes} |")
     lines += ["", "## Reproduction from starts perturbed by up to 2 cm", ""]
-    lines += ["| side | runs | reached the goal | median time (s) | largest 30 ms mean force (N) |", "| --- | --- | --- | --- | --- |"]
+    window = SafetyLimits().force_window
+    lines += [f"| side | runs | reached the goal | median time (s) | largest {window:g} s mean force (N) |", "| --- | --- | --- | --- | --- |"]
     for side in dict.fromkeys(sides):
         mine = [log for log, s in zip(logs, sides) if s == side]
         good = [log for log in mine if log.stop_reason == "success"]
         median = f"{np.median([log.duration for log in good]):.2f}" if good else "-"
-        force = max(_window_force(log) for log in mine)
+        force = max(_window_force(log, window) for log in mine)
         lines.append(f"| {side} | {len(mine)} | {len(good)} | {median} | {force:.1f} |")
     failures = [log.stop_reason for log in logs if log.stop_reason != "success"]
     if failures:
@@ -132,8 +134,11 @@ def write_summary(
     return write_atomically(path, lambda temporary: temporary.write_text(text), overwrite=overwrite)
 
 
-def _window_force(log: RunLog, ticks: int = 3) -> float:
+def _window_force(log: RunLog, window: float) -> float:
+    """The largest ``|f|`` of a run averaged over ``window`` s, as the force limit averages it."""
     magnitude = np.linalg.norm(log.wrench[:, :3], axis=1)
+    period = float(np.median(np.diff(log.time))) if len(log.time) > 1 else window
+    ticks = max(1, int(round(window / period)))
     if len(magnitude) < ticks:
         return float(magnitude.max(initial=0.0))
     return float(np.convolve(magnitude, np.ones(ticks) / ticks, mode="valid").max())

@@ -38,6 +38,10 @@ class SafetyLimits:
             meeting a plate at 0.15 m/s reads 50-90 N for 1-2 ms in the simulator),
             a force that keeps building up does not.
         force_window: s over which ``max_force`` averages (one tick when shorter).
+            At FRI's 100 Hz an impact is one sample of up to 95 N among the 20-25 N
+            of the pressing that follows: 30 ms (three samples) averaged it to 46-49 N
+            in one valley run over a lossy link in three; 0.1 s averages it to about
+            32 N, and a force that keeps building up still stops the run within 0.1 s.
         max_peak_force: largest single reading ``|f|`` in N (a plausibility check).
         max_peak_torque: largest single reading ``|tau|`` in N m (a plausibility check):
             the peak force at a 13 cm lever.
@@ -49,7 +53,7 @@ class SafetyLimits:
     """
 
     max_force: float = 40.0
-    force_window: float = 0.03
+    force_window: float = 0.1
     max_peak_force: float = 150.0
     max_peak_torque: float = 20.0
     max_speed: float = 0.5

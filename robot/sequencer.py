@@ -332,6 +332,7 @@ class Sequencer:
         self._rows: dict[str, list] = {key: [] for key in _LOG_KEYS}
         self._previous: RobotReading | None = None  # the last plausible reading
         self._limit_stop: tuple[Ending, str] | None = None  # the limit that ended the run
+        self._held_at: int | None = None  # the number of ticks logged at the last tick the backend held
         self._start_time: float | None = None
         self._success_since: float | None = None
         self._reference = self._given_reference
@@ -375,6 +376,8 @@ class Sequencer:
         held = not getattr(self.backend, "commanding", True)
         command = np.zeros(6) if violation or held else self.executor.step(state, period)
         self._log_row(reading, position, wrench, command, phase, probabilities)
+        if held:
+            self._held_at = len(self._rows["time"])
         return command, violation
 
     def _log_row(self, reading: RobotReading, position, wrench, command, phase: int, probabilities) -> None:
@@ -399,8 +402,9 @@ class Sequencer:
           speed, so it would carry the tool on past the demonstrations' end), or
         * the phase has been active for its demonstrated duration (``info["duration"]``,
           when known) and past its dwell, and the tool has come to rest: it moved less than
-          ``rest_speed`` x ``rest_time`` over the last ``rest_time`` s (a task ending
-          against a stop).
+          ``rest_speed`` x ``rest_time`` over the last ``rest_time`` s while the backend
+          passed the primitive on (a task ending against a stop; a tool that rests because
+          the link held it has not ended its phase).
         """
         order, decider = self.decider.order, self.decider
         positions = self._rows["position"]
@@ -414,7 +418,8 @@ class Sequencer:
         active = decider.ticks_in_phase * period
         duration = primitive.info.get("duration") or 0.0
         rest_ticks = max(1, int(math.ceil(self.rest_time / period)))
-        if active >= duration and decider.ticks_in_phase > decider.dwell_ticks and len(positions) > rest_ticks:
+        pushed = self._held_at is None or len(positions) - self._held_at >= rest_ticks
+        if pushed and active >= duration and decider.ticks_in_phase > decider.dwell_ticks and len(positions) > rest_ticks:
             if float(np.linalg.norm(position - positions[-1 - rest_ticks])) <= self.rest_speed * self.rest_time:
                 return "last phase ended: the tool came to rest"
         return None

@@ -153,13 +153,13 @@ def test_duplicated_and_late_measurements_are_discarded(link):
     assert (backend.stats.duplicated, backend.stats.late, backend.stats.commands) == (1, 1, 2)
 
 
-def test_a_gap_holds_the_cycle_and_a_long_gap_disables_force_until_recovery():
+def test_a_short_gap_keeps_force_and_a_long_gap_disables_it_until_recovery():
     backend = make_backend(recovery_cycles=3, max_misses=3)
     controller = HandController(backend)
     try:
         answers = [exchange(backend, controller, [commanding_measurement(s).encode()])[1] for s in (1, 2, 3, 4)]
         assert [a.add_tcp_ft[0] for a in answers] == [0, 0, 5, 5]  # force after 3 healthy cycles
-        assert exchange(backend, controller, [commanding_measurement(6).encode()])[1].add_tcp_ft[0] == 0  # 1 missed
+        assert exchange(backend, controller, [commanding_measurement(6).encode()])[1].add_tcp_ft[0] == 5  # 1 missed
         assert exchange(backend, controller, [commanding_measurement(7).encode()])[1].add_tcp_ft[0] == 5
         # 3 missed in a row: force off until 3 gap-free cycles.
         forces = [exchange(backend, controller, [commanding_measurement(s).encode()])[1].add_tcp_ft[0]
@@ -195,7 +195,7 @@ def test_newest_of_queued_measurements_is_answered_and_counted_as_skipped(link):
     backend, controller = link
     exchange(backend, controller, [commanding_measurement(1).encode()])
     _, answer = exchange(backend, controller, [commanding_measurement(s).encode() for s in (2, 3)])
-    assert answer.refl_seq == 3 and answer.add_tcp_ft[0] == 0  # 2 went unanswered: hold
+    assert answer.refl_seq == 3 and answer.add_tcp_ft[0] == 5  # 2 went unanswered; 3 is fresh, so its force goes out
     assert backend.stats.skipped == 1 and backend.stats.missed == 0
 
 
@@ -329,13 +329,12 @@ def test_lossy_link_completes_and_never_answers_a_corrupted_measurement():
     assert stats.malformed_commands == stats.corrupted_commands
     assert stats.foreign == 0 and all(r.answers_intact for r in fake.commands)
     assert ticks == backend.stats.accepted == backend.stats.commands
-    # A force goes out only when the measurement and the one before it both arrived intact and in CMD.
+    # A force goes out only in answer to a measurement that arrived intact and in CMD.
     for record in fake.commands:
         if record.command.add_tcp_ft[2] != 0.0:
             seq = record.command.refl_seq
-            assert fake.measurements[seq].state == FriState.CMD
-            assert fake.measurements[seq].fault == "" and fake.measurements[(seq - 1) % 65536].fault == ""
-    # Idle machine: ~250 of 300 carry force (~6 % lost, each costing the next cycle too, plus recoveries);
+            assert fake.measurements[seq].state == FriState.CMD and fake.measurements[seq].fault == ""
+    # Idle machine: ~270 of 300 carry force (~6 % lost, plus recoveries after three in a row);
     # a machine loaded by other jobs makes the client skip cycles, so only ask for a third.
     assert backend.stats.force_commands > 100
     # Pressed into the floor by -10 N: 2 mm deep at rest against 5000 N/m.

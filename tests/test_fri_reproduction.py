@@ -190,7 +190,9 @@ def test_silence_ends_the_run_with_its_status_within_one_and_a_half_timeouts(mod
     plant = Valley(START, seed=3, time_limit=20.0)
 
     def fall_silent(process, fake):
-        wait_for(lambda: fake.stats.on_time >= 50)
+        # 1 s of the task, which takes about 3 s of the plant's cycles to reach its end: silent mid-run
+        # however slowly the client answers at first.
+        wait_for(lambda: fake.stats.cycles >= 100)
         fake.silence(60.0)
 
     process, stdout, stderr, fake, ended = reproduce(model_file, tmp_path / "run.csv", plant, during=fall_silent)

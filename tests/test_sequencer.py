@@ -240,6 +240,29 @@ def test_without_a_success_test_the_run_ends_with_the_last_phase(valley_model):
     assert progress[-1] >= -0.002 and (progress[:-1] < -0.002).all()
 
 
+class HeldAWhile(WithoutSuccessTest):
+    """A link that holds (``commanding`` false) for 3 s, from 2 s on, while the last phase slides: longer
+    than that phase's demonstrated duration (2.6 s), after which a tool at rest may have ended it."""
+
+    @property
+    def commanding(self) -> bool:
+        return not 200 <= self.ticks < 500
+
+
+def test_a_tool_at_rest_because_the_link_held_it_has_not_ended_its_phase(valley_model):
+    demos, model, primitives = valley_model
+    goal = attach_primitives(model, demos)["goal"]
+    backend = HeldAWhile()
+    log = robot.Sequencer(model, primitives, backend, robot.SafetyLimits(max_time=8.0), goal=goal).run()
+    last = log.info["phase_order"][-1]
+    held = slice(200 - 1, 500 - 1)  # the ticks the link held (rows count from the first tick)
+    assert (log.phase[held] == last).all() and not log.commanded[held].any()
+    # The tool came to rest while held (less than 0.5 mm in the held stretch's last 0.1 s) ...
+    assert np.linalg.norm(log.position[held][-1] - log.position[held][-11]) < 5e-4
+    # ... yet the run went on to the demonstrations' end once the link passed force on again.
+    assert log.stop_reason == "last phase ended: reached the demonstrations' end" and backend.valley.success()
+
+
 def test_a_stop_before_the_run_ends_it_at_once(valley_model):
     _, model, primitives = valley_model
     sequencer = robot.Sequencer(model, primitives, robot.sim.Valley(side="left"))

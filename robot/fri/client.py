@@ -19,8 +19,12 @@ Safety rules (the client never trusts the link, nor anyone else on the network):
   never answered; so are duplicated and late (older sequence number) ones.
 - The wrench is passed on only while the interface is in CMD, quality is at least
   ``min_quality``, drives are powered without error, the controller is in
-  Cartesian impedance, and no measurement has been missed since the previous one.
-  Otherwise the command holds: zero added wrench, measured frame.
+  Cartesian impedance, and force is enabled (below). Otherwise the command holds:
+  zero added wrench, measured frame. A single lost measurement does not hold: the
+  answer is computed from the fresh measurement that follows it, and a cycle
+  without force in contact makes the tool bounce (with 5 % of the datagrams lost
+  each way, holding on every gap failed one in three valley runs; passing the
+  wrench on, none of eight).
 - After ``max_misses`` consecutive missed measurements (a sequence gap, or
   silence longer than ``max_misses`` cycles) force is disabled until
   ``recovery_cycles`` consecutive measurements arrive without a gap.
@@ -227,7 +231,6 @@ class FRIBackend:
         self._first_timestamp: float | None = None
         self._force_enabled = False
         self._healthy_run = 0
-        self._cycle_clean = False
 
     # -- Backend protocol -------------------------------------------------------------
 
@@ -343,7 +346,6 @@ class FRIBackend:
         return (
             m is not None
             and self._force_enabled
-            and self._cycle_clean
             and m.state == FriState.CMD
             and m.quality >= self.min_quality
             and m.power != 0
@@ -432,7 +434,6 @@ class FRIBackend:
         self._last_accept_time = time.perf_counter()
         if gap >= self.max_misses:
             self._disable_force(f"{gap} consecutive measurements missed")
-        self._cycle_clean = gap == 0
         # The measurement after a gap is the first of a new gap-free run.
         self._healthy_run = 1 if gap > 0 else self._healthy_run + 1
         if not self._force_enabled and self._healthy_run >= self.recovery_cycles:
@@ -488,7 +489,6 @@ class FRIBackend:
             self.stats.link_losses += 1
         self._force_enabled = False
         self._healthy_run = 0
-        self._cycle_clean = False
 
     def _resync(self, reason: str) -> None:
         logger.info("FRI sequence tracking restarted: %s", reason)
