@@ -135,11 +135,13 @@ def _positive(text: str) -> int:
     return value
 
 
-def _non_negative(text: str) -> float:
+def non_negative_number(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
     return _finite_number(text, "non-negative", lambda value: value >= 0.0)
 
 
-def _positive_float(text: str) -> float:
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number > 0."""
     return _finite_number(text, "positive", lambda value: value > 0.0)
 
 
@@ -256,10 +258,10 @@ def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
     """The structural model options (fit and select)."""
     parser.add_argument("--wrench-observation", action="store_true",
                         help="model the wrench per phase (contact states become identifiable)")
-    parser.add_argument("--wrench-min-std", type=_non_negative, default=0.0, metavar="STD",
+    parser.add_argument("--wrench-min-std", type=non_negative_number, default=0.0, metavar="STD",
                         help="with --wrench-observation: smallest spread of each phase's wrench in contact "
                              "coordinates (0.2: the pressing force varies by about 20%% between demonstrations)")
-    parser.add_argument("--wrench-dof", type=_positive_float, default=None, metavar="NU",
+    parser.add_argument("--wrench-dof", type=positive_number, default=None, metavar="NU",
                         help="with --wrench-observation: a Student t with NU degrees of freedom in place of the "
                              "Gaussian, so that a contact's impact sample does not widen its phase (4 is robust)")
     parser.add_argument("--mirror", choices=("x", "y", "z"), help="one phase for both sides of a chamfer symmetric about this axis")
@@ -273,7 +275,7 @@ def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dynamics-order", type=_positive, default=1, metavar="P",
                         help="each step of a phase's dynamics depends on the P samples before it "
                              "(2: also on the velocity it carries; default 1, the paper's)")
-    parser.add_argument("--ridge", type=_positive_float, default=1e-2,
+    parser.add_argument("--ridge", type=positive_number, default=1e-2,
                         help="prior on the dynamics' standardised coefficients, in observations "
                              "(1: a unit-information prior, which two demonstrations need to generalise; default 0.01)")
 
@@ -514,7 +516,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 success, 2 bad input)."""
+    """Run the command line; returns the exit status (0 success, 2 bad input, 130 interrupted)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     asked = next((word for word in argv if not word.startswith("-")), None)
     # No subcommand named: the top-level help and errors need no lazy subcommand's arguments.
@@ -530,6 +532,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             message = " ".join(str(error).split())
             print(f"phasemodels {args.command}: error: {message}", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:  # Ctrl-C outside a run that handles it itself (reproduce does)
+            print(f"phasemodels {args.command}: interrupted", file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

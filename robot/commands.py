@@ -149,7 +149,7 @@ def _address(text: str) -> str:
 
 def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``phasemodels reproduce MODEL (--task TASK | --fri PORT) --out RUN.csv``; the exit statuses as epilog."""
-    from phasemodels.cli import _non_negative as non_negative, _positive_float as positive
+    from phasemodels.cli import non_negative_number, positive_number
 
     parser.epilog = EXIT_STATUS_EPILOG
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
@@ -161,15 +161,15 @@ def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fri-peer", type=_address, metavar="HOST",
                         help="--fri: the controller's address; datagrams from elsewhere are ignored "
                              "(default: whoever sends the first valid measurement)")
-    parser.add_argument("--timeout", type=positive, default=1.0,
+    parser.add_argument("--timeout", type=positive_number, default=1.0,
                         help="--fri: end the run after this many seconds of silence (default 1)")
     parser.add_argument("--start", type=_start, metavar="X,Y,Z", help="start position in m (default: the task's)")
     parser.add_argument("--side", help="valley: left or right start (default left)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
-    parser.add_argument("--max-force", type=positive, default=40.0, help="force limit in N (default 40)")
-    parser.add_argument("--max-time", type=positive, default=None,
+    parser.add_argument("--max-force", type=positive_number, default=40.0, help="force limit in N (default 40)")
+    parser.add_argument("--max-time", type=positive_number, default=None,
                         help=f"time limit in s (default {SIMULATOR_MAX_TIME:g} in the simulator, none over FRI)")
-    parser.add_argument("--workspace-margin", type=non_negative, default=None, metavar="M",
+    parser.add_argument("--workspace-margin", type=non_negative_number, default=None, metavar="M",
                         help="m added on every side of the demonstrations' box that measurements must stay in "
                              f"(default {DEFAULT_WORKSPACE_MARGIN:g})")
     parser.add_argument("--out", required=True, metavar="RUN.csv", help="run log to write (.csv or .parquet)")
