@@ -42,9 +42,14 @@ class SafetyLimits:
             of the pressing that follows: 30 ms (three samples) averaged it to 46-49 N
             in one valley run over a lossy link in three; 0.1 s averages it to about
             32 N, and a force that keeps building up still stops the run within 0.1 s.
-        max_peak_force: largest single reading ``|f|`` in N (a plausibility check).
+        max_peak_force: largest single reading ``|f|`` in N (a plausibility check: a force
+            no contact of the arm makes, beyond what an LWR4+ can exert and the range of
+            the F/T sensors it carries; the sustained force is ``max_force``'s). The
+            impact of a rigid tool on a stiff plate is one sample of 25-155 N at 100 Hz
+            (the largest of some twenty simulated valley runs over FRI: 154 N), so 150 N
+            stopped about one clean run in twenty; 500 N leaves a factor of three.
         max_peak_torque: largest single reading ``|tau|`` in N m (a plausibility check):
-            the peak force at a 13 cm lever.
+            the hose's couplings peak at 0.8 N m.
         max_speed: largest tool speed in m/s between two successive measurements (a
             plausibility check: a position that jumps is a fault, not a motion).
         workspace_low, workspace_high: ``(3,)`` corners of the allowed box in m,
@@ -54,7 +59,7 @@ class SafetyLimits:
 
     max_force: float = 40.0
     force_window: float = 0.1
-    max_peak_force: float = 150.0
+    max_peak_force: float = 500.0
     max_peak_torque: float = 20.0
     max_speed: float = 0.5
     workspace_low: tuple[float, float, float] | None = None
