@@ -155,7 +155,7 @@ def _finite_number(text: str, kind: str, accept) -> float:
     return value
 
 
-def _check_output(path: str | os.PathLike, force: bool, inputs: Sequence[str | os.PathLike] = ()) -> Path:
+def check_output(path: str | os.PathLike, force: bool, inputs: Sequence[str | os.PathLike] = ()) -> Path:
     """An output path that may be written, checked before the work starts.
 
     Refuses a file the same command reads (also with ``--force``), an existing file
@@ -307,7 +307,7 @@ def run_fit(args: argparse.Namespace) -> int:
         raise UsageError("--method svi has no sticking sub-states; use --method em")
     if args.dynamics_order > 1 and args.method == "svi":
         raise UsageError("--method svi has first-order dynamics only; use --method em")
-    out = _check_output(args.out, args.force, args.demos)
+    out = check_output(args.out, args.force, args.demos)
     fit_svi = _svi_fitter() if args.method == "svi" else None
     if args.method == "svi" and fit_svi is None:
         raise UsageError("--method svi: svi is not available yet")
@@ -380,7 +380,7 @@ def run_select(args: argparse.Namespace) -> int:
 
     plot = None
     if args.plot:
-        plot = _check_output(args.plot, args.force, args.demos)
+        plot = check_output(args.plot, args.force, args.demos)
         _check_figure_format(plot)
     if args.max_phases is not None and args.min_phases > args.max_phases:
         raise UsageError(f"--min-phases {args.min_phases} is above --max-phases {args.max_phases}")
@@ -424,7 +424,7 @@ def run_segment(args: argparse.Namespace) -> int:
     """Write the phase posteriors, Viterbi path and online phase of one demonstration."""
     from phasemodels.modelfile import load_model
 
-    out = _check_output(args.out, args.force, [args.model, args.demo]) if args.out else None
+    out = check_output(args.out, args.force, [args.model, args.demo]) if args.out else None
     model, _ = load_model(args.model)
     (demo,) = _load_demos([args.demo], args)
     table = segmentation_table(model, demo)
@@ -455,7 +455,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     out = check_output_directory(args.out)
     if out.is_dir():  # each file as any output; the directory is created when missing
         for i in range(args.demos):
-            _check_output(out / f"{args.task}_{i:03d}.csv", args.force)
+            check_output(out / f"{args.task}_{i:03d}.csv", args.force)
     for path in write_demonstrations(args.task, args.demos, args.seed, out, overwrite=args.force):
         print(path)
     return 0

@@ -222,18 +222,15 @@ def run_reproduce(args: argparse.Namespace) -> int:
     Bad input raises :class:`CommandError`; the command line reports it with exit status 2.
     The other statuses are :data:`EXIT_STATUS`'s (the module docstring).
     """
+    from phasemodels.cli import check_output
     from phasemodels.modelfile import load_model
 
     import robot.sim
     from robot.sequencer import Sequencer
 
-    out = Path(args.out)
+    out = check_output(args.out, args.force, [args.model])
     if out.suffix.lower() not in (".csv", ".parquet"):
         raise CommandError(f"--out {out}: expected a .csv or .parquet file")
-    if out.exists() and not args.force:
-        raise CommandError(f"--out {out}: exists already; pass --force to replace it")
-    if not out.parent.is_dir():
-        raise CommandError(f"--out {out}: directory {out.parent} does not exist")
     if (args.fri is None) == (args.task is None):
         raise CommandError("give either --task valley|corner|hose or --fri PORT")
     model, header = load_model(args.model)

@@ -64,12 +64,16 @@ CASES = {
     "simulate --out a demonstration": (["simulate", "valley", "--demos", "1", "--out", "demo_000.csv", "--force"],
                                        "is not a directory"),
     "demo --out a demonstration": (["demo", "--out", "demo_000.csv", "--force"], "is not a directory"),
+    "reproduce --out its model": (["reproduce", "model.safetensors", "--task", "valley", "--out", "model.safetensors",
+                                   "--force"], "is also an input"),
     # no existing file is replaced without --force
     "fit --out an existing model": (FIT + ["--out", "model.safetensors"], "exists already"),
     "segment --out existing labels": (["segment", "model.safetensors", "demo_000.csv", "--out", "labels.csv"], "exists already"),
     "select --plot an existing plot": (["select", "DEMOS", "--plot", "bic.png"], "exists already"),
     "simulate into existing demonstrations": (["simulate", "valley", "--demos", "1", "--out", "sim"], "exists already"),
     "demo into an existing report": (["demo", "--out", "demo-out"], "exists already"),
+    "reproduce --out existing labels": (["reproduce", "model.safetensors", "--task", "valley", "--out", "labels.csv"],
+                                        "exists already"),
 }
 
 
