@@ -14,7 +14,8 @@ import time
 
 import numpy as np
 
-from robot.evaluation import bic_choice, evaluate_task, identifiable_options, task_phases
+from experiments.evaluation import bic_choice, evaluate_task, task_phases
+from robot.sim.model_options import task_options
 
 
 def main() -> None:
@@ -25,7 +26,7 @@ def main() -> None:
     args = parser.parse_args()
     report = {}
     for task in args.tasks:
-        for name, options in (("paper", {}), ("identifiable", identifiable_options(task))):
+        for name, options in (("paper", {"preset": "paper"}), ("identifiable", task_options(task))):
             start = time.perf_counter()
             runs = [evaluate_task(task, seed, options) for seed in range(args.seeds)]
             entry = {key: {"mean": float(np.mean([r[key] for r in runs])), "min": float(np.min([r[key] for r in runs])),

@@ -45,7 +45,7 @@ def main() -> None:
     args = parser.parse_args()
 
     demos = sample_demonstrations(reference_model(args.phases, noise_std=args.noise), args.demos, args.samples, args.seed)
-    model = InputDrivenARHMM(args.phases)
+    model = InputDrivenARHMM(args.phases, preset="paper")
     data = model.prepare(demos)
     factory = functools.partial(ARHMMPyroModel, model)
 

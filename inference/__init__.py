@@ -2,31 +2,37 @@
 
 Nothing here knows about forces, robots or files: models hand over log
 potentials (:class:`HMMPotentials`) and weighted M-steps, and receive posteriors.
+
+:data:`__all__` is the user API. The other names imported here are the building
+blocks that models' components use (weighted regressions, softmax regression,
+k-means); like every internal, they are importable by module path as well
+(``inference.regression``, ``inference.softmax_regression``, ``inference.kmeans``,
+``inference.messages``, ``inference.em``).
 """
 
-from .em import EMModel, EMResult, fit_em, reseed_dead_phases
-from .kmeans import KMeansResult, kmeans, ordered_kmeans
-from .messages import filter_predict, filter_update, forward_backward, forward_filter, log_partition, most_likely_path
+from typing import Any
+
+from .em import EMModel, EMResult, fit_em
+from .kmeans import kmeans, ordered_kmeans
+from .messages import forward_backward, forward_filter, log_partition, most_likely_path
 from .online import OnlineModel, PhaseFilter
 from .queries import filtered, posterior, viterbi
 from .potentials import Filtered, HMMPotentials, Posterior
-from .runner import job_hash, run_jobs
 from .selection import SelectionResult, select_phases
 from .regression import (
-    LinearGaussianFit,
     linear_gaussian_log_prior,
     padded_weighted_linear_regression,
     weighted_linear_regression,
     whitened_residual_log_density,
 )
-from .softmax_regression import (
-    SoftmaxFit,
-    fit_softmax_regression,
-    masked_log_softmax,
-    softmax_log_probabilities,
-    softmax_objective,
-)
+from .softmax_regression import fit_softmax_regression, softmax_log_probabilities, softmax_objective
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
+
+# Variational inference and MCMC import Pyro: these names load their module on first use.
+_LAZY = {
+    "SVIResult": "svi", "fit_svi": "svi", "posterior_predictive_segmentation": "svi",
+    "NUTSResult": "mcmc", "fit_nuts": "mcmc",
+}
 
 __all__ = [
     "ConvergenceWarning",
@@ -34,45 +40,36 @@ __all__ = [
     "EMResult",
     "Filtered",
     "HMMPotentials",
-    "KMeansResult",
     "LikelihoodDecreaseWarning",
-    "LinearGaussianFit",
+    "NUTSResult",
     "OnlineModel",
     "PhaseFilter",
     "Posterior",
+    "SVIResult",
     "SelectionResult",
-    "SoftmaxFit",
-    "filter_predict",
-    "filter_update",
-    "fit_em",
-    "fit_softmax_regression",
-    "forward_backward",
     "filtered",
+    "fit_em",
+    "fit_nuts",
+    "fit_svi",
+    "forward_backward",
     "forward_filter",
-    "job_hash",
-    "kmeans",
-    "linear_gaussian_log_prior",
     "log_partition",
-    "masked_log_softmax",
     "most_likely_path",
-    "ordered_kmeans",
-    "padded_weighted_linear_regression",
     "posterior",
-    "reseed_dead_phases",
-    "run_jobs",
+    "posterior_predictive_segmentation",
     "select_phases",
-    "softmax_log_probabilities",
-    "softmax_objective",
     "viterbi",
-    "weighted_linear_regression",
-    "whitened_residual_log_density",
 ]
 
 
-def __getattr__(name: str):
-    """Variational inference imports Pyro, so it loads only when first asked for."""
-    if name in ("fit_svi", "SVIResult", "posterior_predictive_segmentation"):
-        from . import svi
+def __getattr__(name: str) -> Any:
+    """Variational inference and MCMC import Pyro, so they load only when first asked for."""
+    if name in _LAZY:
+        import importlib
 
-        return getattr(svi, name)
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module 'inference' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

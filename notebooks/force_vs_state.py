@@ -26,13 +26,13 @@
 # * the median delay from a true phase change until the filter names the new phase,
 # * the reproduction success rate of the learned primitives in the simulator.
 #
-# Three models: the paper's; the identifiable one (`robot.evaluation.identifiable_options`),
+# Three models: the paper's; the identifiable one (the contact preset, with `robot.sim.model_options.task_options`),
 # whose wrench observation term tells the phase from what the tool feels whatever
 # drives the transitions; and that model without its wrench term, where the wrench
 # reaches the phase only through the transitions (and the dynamics' input) of a model
 # whose phases are otherwise identifiable: the comparison the paper's claim is about.
 #
-# See `robot.ablation` (also `phasemodels ablate`). Small sizes by default; set
+# See `experiments.ablation` (also `phasemodels ablate`). Small sizes by default; set
 # `PHASEMODELS_FULL=1` for 10 seeds, the three models and reproductions.
 
 # %%
@@ -45,9 +45,9 @@ from matplotlib.figure import Figure
 from matplotlib_inline.backend_inline import set_matplotlib_formats
 
 import inference
+from experiments.ablation import FEATURES, METRICS, MODELS, margins, plot_ablation, run_ablation, summarise
+from experiments.ablation import ablation_demonstrations
 from phasemodels import InputDrivenARHMM
-from robot.ablation import FEATURES, METRICS, MODELS, margins, plot_ablation, run_ablation, summarise
-from robot.ablation import ablation_demonstrations
 
 set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
@@ -99,7 +99,7 @@ train, test = list(demos[:2]), demos[2]
 figure = Figure(figsize=(12, 3.6), layout="constrained")
 axes = figure.subplots(1, 2, sharey=True)
 for ax, features in zip(axes, ("force", "state")):
-    model = InputDrivenARHMM(3, features)
+    model = InputDrivenARHMM(3, features, preset="paper")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", inference.ConvergenceWarning)
         inference.fit_em(model, train, restarts=SIZES["restarts"], seed=0)

@@ -45,8 +45,8 @@ import inference
 from phasemodels import InputDrivenARHMM
 from phasemodels.evaluation import evaluate_segmentation
 from phasemodels.selection import select_phases
-from robot.evaluation import identifiable_options
 from robot.sim import make_scene, simulate_demonstrations
+from robot.sim.model_options import task_options
 
 set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
@@ -62,10 +62,10 @@ warnings.simplefilter("ignore", inference.ConvergenceWarning)  # the tables' `co
 
 
 def model_options(task: str, variant: str) -> dict:
-    """Options of the paper's model (none) or of the identifiable variant for ``task``."""
+    """Options of the paper's model or of the identifiable (contact) variant for ``task``."""
     if variant == "paper":
-        return {}
-    return identifiable_options(task)
+        return {"preset": "paper"}
+    return task_options(task)
 
 
 # %% [markdown]
@@ -171,9 +171,9 @@ from inference.svi import fit_svi  # noqa: E402  (imports Pyro)
 from phasemodels.pyro_model import ARHMMPyroModel  # noqa: E402
 
 train, test = demos["valley"][:2], demos["valley"][2:]
-em_model = InputDrivenARHMM(3)
+em_model = InputDrivenARHMM(3, preset="paper")
 em_fit = inference.fit_em(em_model, train, restarts=RESTARTS, seed=0)
-svi_model = InputDrivenARHMM(3)
+svi_model = InputDrivenARHMM(3, preset="paper")
 svi_model.initialize(svi_model.prepare(train), torch.Generator().manual_seed(0))
 svi_fit = fit_svi(svi_model, train, guide="map", steps=SVI_STEPS, lr=0.02, seed=0, progress=False,
                   pyro_model=partial(ARHMMPyroModel, svi_model))

@@ -38,8 +38,8 @@ from matplotlib_inline.backend_inline import set_matplotlib_formats
 import inference
 import robot
 from phasemodels import InputDrivenARHMM
-from robot.evaluation import identifiable_options
 from robot.sim import Hose, simulate_demonstrations
+from robot.sim.model_options import task_options
 
 set_matplotlib_formats("png")  # show Figure objects inline (the notebooks never use pyplot)
 FULL = os.environ.get("PHASEMODELS_FULL") == "1"
@@ -53,7 +53,7 @@ warnings.simplefilter("ignore", inference.ConvergenceWarning)
 demos = simulate_demonstrations("valley", 2, seed=0, speed=SPEED)  # one from the left, one from the right
 models = {}
 for count in (1, 2):
-    models[count] = InputDrivenARHMM(3)
+    models[count] = InputDrivenARHMM(3, preset="paper")
     inference.fit_em(models[count], demos[:count], restarts=RESTARTS, seed=0)
 
 # %% [markdown]
@@ -139,7 +139,7 @@ figure
 
 # %%
 hose_demos = simulate_demonstrations("hose", 2, seed=0, speed=SPEED)
-hose_model = InputDrivenARHMM(2, **identifiable_options("hose"))
+hose_model = InputDrivenARHMM(2, **task_options("hose"))
 inference.fit_em(hose_model, hose_demos, restarts=RESTARTS, seed=0)
 primitives = robot.learn_primitives(hose_model, hose_demos)
 run = robot.Sequencer(hose_model, primitives, backend=Hose(seed=1, time_limit=REPRODUCTION_TIME)).run()

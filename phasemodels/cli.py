@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 import warnings
@@ -18,15 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
+from phasemodels.exceptions import UsageError
 from phasemodels.files import check_not_an_input, write_atomically
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
-FEATURE_CHOICES = ("force", "state", "force+state", "none")
 DEFAULT_MAX_PHASES = 8
-
-
-class UsageError(ValueError):
-    """Bad input on the command line (exit status 2)."""
 
 
 @dataclass(frozen=True)
@@ -37,8 +34,8 @@ class Subcommand:
         help: one line for ``phasemodels --help``.
         add_arguments: adds the subcommand's arguments to its parser.
         run: runs it and returns the exit status.
-        lazy: its arguments come from a ``robot`` module, which is imported only
-            when this subcommand is the one asked for.
+        lazy: its arguments come from a ``robot`` or ``experiments`` module, which is
+            imported only when this subcommand is the one asked for.
     """
 
     help: str
@@ -242,7 +239,6 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--phases", type=_phases, default="auto", help="number of phases, or 'auto' (BIC); default auto")
     parser.add_argument("--max-phases", type=_positive, default=None,
                         help=f"largest K tried by --phases auto (default {DEFAULT_MAX_PHASES}, or fewer where the data support fewer)")
-    parser.add_argument("--transition-features", choices=FEATURE_CHOICES, default="force")
     parser.add_argument("--restarts", type=_positive, default=3, help="EM initialisations (default 3)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300, help="EM iterations per restart (default 300)")
@@ -255,42 +251,69 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
-    """The structural model options (fit and select)."""
-    parser.add_argument("--wrench-observation", action="store_true",
-                        help="model the wrench per phase (contact states become identifiable)")
-    parser.add_argument("--wrench-min-std", type=non_negative_number, default=0.0, metavar="STD",
-                        help="with --wrench-observation: smallest spread of each phase's wrench in contact "
-                             "coordinates (0.2: the pressing force varies by about 20%% between demonstrations)")
-    parser.add_argument("--wrench-dof", type=positive_number, default=None, metavar="NU",
-                        help="with --wrench-observation: a Student t with NU degrees of freedom in place of the "
-                             "Gaussian, so that a contact's impact sample does not widen its phase (4 is robust)")
-    parser.add_argument("--mirror", choices=("x", "y", "z"), help="one phase for both sides of a chamfer symmetric about this axis")
-    parser.add_argument("--ordered", action="store_true", help="phases only move forward in their order")
-    parser.add_argument("--min-duration", type=_positive, default=1, metavar="STEPS",
-                        help="with --ordered: every phase lasts at least this many samples, except the last "
-                             "of a demonstration (default 1)")
-    parser.add_argument("--sticking", action="store_true",
-                        help="every phase may begin with the tool sticking (at rest, feeling its own wrench) "
-                             "and end with it at rest")
-    parser.add_argument("--dynamics-order", type=_positive, default=1, metavar="P",
-                        help="each step of a phase's dynamics depends on the P samples before it "
-                             "(2: also on the velocity it carries; default 1, the paper's)")
-    parser.add_argument("--ridge", type=positive_number, default=1e-2,
-                        help="prior on the dynamics' standardised coefficients, in observations "
-                             "(1: a unit-information prior, which two demonstrations need to generalise; default 0.01)")
+    """``--preset`` and one flag per field of :class:`~phasemodels.config.ModelConfig`, generated from it.
+
+    A flag left out keeps the preset's value (``argparse.SUPPRESS``), so the namespace
+    holds exactly the overrides the user gave.
+    """
+    from phasemodels.config import DEFAULT_PRESET, OPTIONS, PRESETS, preset_values
+
+    group = parser.add_argument_group(
+        "model", "the model's configuration: a preset, and flags that override single options of it"
+    )
+    group.add_argument("--preset", choices=tuple(PRESETS), default=DEFAULT_PRESET,
+                       help="contact: the model that makes the phases of contact tasks identifiable (the default); "
+                            "paper: the seed paper's model exactly, for comparisons")
+    for name, option in OPTIONS.items():
+        help_text = f"{option.help} ({preset_values(name)})"
+        flag = _flag(name)
+        if option.kind == "flag":
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
+            continue
+        choices = [*option.choices, *(["none"] if option.optional else [])]
+        metavar = "{" + ",".join(choices) + "}" if option.kind == "choice" else option.metavar or name.upper()
+        group.add_argument(flag, type=_option_type(option), default=argparse.SUPPRESS, metavar=metavar, help=help_text)
 
 
-def _model_options(args: argparse.Namespace) -> dict:
-    """The :class:`InputDrivenARHMM` options of :func:`_model_option_arguments`, checked."""
-    if args.min_duration > 1 and not args.ordered:
-        raise UsageError("--min-duration above 1 needs --ordered")
-    if args.sticking and args.min_duration > 1:
-        raise UsageError("--sticking and --min-duration above 1 cannot be combined")
-    if args.wrench_dof is not None and not args.wrench_observation:
-        raise UsageError("--wrench-dof needs --wrench-observation")
-    return {"wrench_observation": args.wrench_observation, "wrench_min_std": args.wrench_min_std, "wrench_dof": args.wrench_dof,
-            "mirror": args.mirror, "ordered": args.ordered, "min_duration": args.min_duration,
-            "sticking": args.sticking, "dynamics_order": args.dynamics_order, "ridge": args.ridge}
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _option_type(option) -> Callable[[str], object]:
+    """An argparse type for one configuration option (``none`` for an optional one's None)."""
+
+    def parse(text: str):
+        if option.optional and text == "none":
+            return None
+        value: object = text
+        if option.kind != "choice":
+            try:
+                value = int(text) if option.kind == "count" else float(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"expected {option.expected()}, got {text!r}") from None
+        if not option.accepts(value):
+            expected = option.expected().replace(" or None", ", or none") if option.optional else option.expected()
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
+
+
+def model_config(args: argparse.Namespace):
+    """The :class:`~phasemodels.config.ModelConfig` of ``--preset`` and the option flags given.
+
+    A combination the configuration refuses is a :class:`UsageError` naming the flags.
+    """
+    from phasemodels.config import OPTIONS, resolve_config
+
+    overrides = {name: getattr(args, name) for name in OPTIONS if hasattr(args, name)}
+    try:
+        return resolve_config(args.preset, **overrides)
+    except ValueError as error:
+        message = str(error)
+        for name in OPTIONS:
+            message = re.sub(rf"\b{name}\b", _flag(name), message)
+        raise UsageError(f"--preset {args.preset}: {message}") from None
 
 
 def run_fit(args: argparse.Namespace) -> int:
@@ -300,33 +323,32 @@ def run_fit(args: argparse.Namespace) -> int:
     from phasemodels.modelfile import fit_summary, save_model
     from phasemodels.selection import max_supported_phases, select_phases
 
-    options = _model_options(args)
-    if args.min_duration > 1 and args.method == "svi":
-        raise UsageError("--method svi has no minimum phase duration; use --method em")
-    if args.sticking and args.method == "svi":
-        raise UsageError("--method svi has no sticking sub-states; use --method em")
-    if args.dynamics_order > 1 and args.method == "svi":
-        raise UsageError("--method svi has first-order dynamics only; use --method em")
-    out = check_output(args.out, args.force, args.demos)
+    config = model_config(args)
     fit_svi = _svi_fitter() if args.method == "svi" else None
-    if args.method == "svi" and fit_svi is None:
-        raise UsageError("--method svi: svi is not available yet")
+    if args.method == "svi":
+        from phasemodels.pyro_model import unsupported_options
+
+        if fit_svi is None:
+            raise UsageError("--method svi: svi is not available yet")
+        refused = unsupported_options(config)
+        if refused:
+            raise UsageError(f"--method svi: {refused}; use --method em, or --preset paper")
+    out = check_output(args.out, args.force, args.demos)
     demos = _load_fittable_demos(args.demos, args)
-    bound = max_supported_phases(demos, args.transition_features, **options)
+    bound = max_supported_phases(demos, preset=config)
     fit_options = {"max_iter": args.max_iter}
     with _numerical_failures(demos):
         if args.phases == "auto":
             max_phases = _check_phase_count(args.max_phases, "--max-phases", bound)
             selection = select_phases(
-                demos, max_phases, "bic", args.transition_features, args.restarts, args.seed,
-                fit_options=fit_options, **options,
+                demos, max_phases, "bic", restarts=args.restarts, seed=args.seed, fit_options=fit_options, preset=config,
             )
             print(selection.table.to_string(index=False))
             print(f"chosen K = {selection.best} (by bic)")
             n_phases, model, result = selection.best, selection.best_model, selection.fits[selection.best]
         else:
             n_phases = _check_phase_count(args.phases, "--phases", bound)
-            model = InputDrivenARHMM(n_phases, args.transition_features, **options)
+            model = InputDrivenARHMM(n_phases, preset=config)
             result = inference.fit_em(model, demos, restarts=args.restarts, seed=args.seed, **fit_options)
         summary = fit_summary(result, args.restarts, "em", seed=args.seed)
         if fit_svi is not None:  # SVI starts from the EM fit, as inference.fit_svi asks
@@ -364,7 +386,6 @@ def _select_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-phases", type=_positive, default=1)
     parser.add_argument("--criterion", choices=("bic", "aic", "heldout"), default="bic")
     parser.add_argument("--count", choices=("model", "paper"), default="model", help="parameter count of BIC/AIC")
-    parser.add_argument("--transition-features", choices=FEATURE_CHOICES, default="force")
     parser.add_argument("--restarts", type=_positive, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300)
@@ -384,9 +405,9 @@ def run_select(args: argparse.Namespace) -> int:
         _check_figure_format(plot)
     if args.max_phases is not None and args.min_phases > args.max_phases:
         raise UsageError(f"--min-phases {args.min_phases} is above --max-phases {args.max_phases}")
-    options = _model_options(args)
+    config = model_config(args)
     demos = _load_fittable_demos(args.demos, args)
-    bound = max_supported_phases(demos, args.transition_features, **options)
+    bound = max_supported_phases(demos, preset=config)
     max_phases = _check_phase_count(args.max_phases, "--max-phases", bound)
     min_phases = _check_phase_count(args.min_phases, "--min-phases", bound)
     with _numerical_failures(demos):
@@ -394,13 +415,13 @@ def run_select(args: argparse.Namespace) -> int:
             demos,
             max(min_phases, max_phases),
             args.criterion,
-            args.transition_features,
+            None,
             args.restarts,
             args.seed,
             args.count,
             min_phases=min_phases,
             fit_options={"max_iter": args.max_iter},
-            **options,
+            preset=config,
         )
     print(result.table.to_string(index=False))
     print(f"chosen K = {result.best} (by {args.criterion})")
@@ -465,7 +486,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 def _lazy(module: str, name: str) -> Callable:
-    """A function of a ``robot`` module, imported only when that subcommand runs."""
+    """A function of a ``robot`` or ``experiments`` module, imported only when that subcommand runs."""
 
     def call(*args):
         import importlib
@@ -486,7 +507,7 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     ),
     "ablate": Subcommand(
         "compare transition features over many seeds",
-        _lazy("robot.ablation", "add_ablate_arguments"), _lazy("robot.ablation", "run_ablate"), lazy=True,
+        _lazy("experiments.ablation", "add_ablate_arguments"), _lazy("experiments.ablation", "run_ablate"), lazy=True,
     ),
     "demo": Subcommand(
         "the whole pipeline on the simulated valley: demonstrate, choose K, fit, learn, reproduce, report",

@@ -21,19 +21,9 @@ import secrets
 from pathlib import Path
 from typing import Callable, Iterable
 
+from phasemodels.exceptions import OutputExistsError, SameFileError
+
 __all__ = ["OutputExistsError", "SameFileError", "check_not_an_input", "write_atomically"]
-
-
-class OutputExistsError(FileExistsError):
-    """The output file exists and replacing it was not asked for."""
-
-    def __init__(self, path: str | os.PathLike) -> None:
-        self.path = str(path)
-        super().__init__(f"{self.path}: exists already; pass --force (overwrite=True) to replace it")
-
-
-class SameFileError(ValueError):
-    """An output path names a file that the same command reads."""
 
 
 def check_not_an_input(output: str | os.PathLike, inputs: Iterable[str | os.PathLike]) -> None:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from phasemodels.exceptions import DemonstrationFileError
 from phasemodels.files import write_atomically
 from phasemodels.demonstration import (
     FORCE_NAMES,
@@ -69,44 +70,6 @@ MIN_SPREAD = 1e-150
 # A spread below this fraction of the column's magnitude is rounding noise: float64
 # resolves about 2.2e-16 of a value, and standardising loses a few digits more.
 MIN_RELATIVE_SPREAD = 1e-12
-
-
-class DemonstrationFileError(ValueError):
-    """A demonstration file (or bag) that cannot be read, with where and why.
-
-    The message always starts with the path, then the column and/or row when the
-    problem has one. Rows count data rows from 1, as a spreadsheet user counts them
-    below the header: ``row 5`` is the fifth sample (the sixth line of a CSV file).
-
-    Attributes:
-        path: the file.
-        column: the offending column (several are joined by ", "), or ``None``.
-        columns: the offending columns as a tuple (empty when none).
-        row: the 1-based data row, or ``None``.
-        problem: the description without the location.
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        problem: str,
-        column: str | Sequence[str] | None = None,
-        row: int | None = None,
-    ) -> None:
-        self.path = str(path)
-        self.columns = () if column is None else (column,) if isinstance(column, str) else tuple(column)
-        self.column = ", ".join(self.columns) if self.columns else None
-        self.row = row
-        self.problem = problem
-        where = []
-        if len(self.columns) == 1:
-            where.append(f"column {self.columns[0]!r}")
-        elif self.columns:
-            where.append(f"columns {', '.join(map(repr, self.columns))}")
-        if row is not None:
-            where.append(f"row {row}")
-        location = f" ({', '.join(where)})" if where else ""
-        super().__init__(f"{self.path}{location}: {problem}")
 
 
 def load_demonstration(

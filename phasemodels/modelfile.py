@@ -8,9 +8,9 @@ The tensors are the model's ``state_dict`` (plus optional tensors named
      "n_phases": 3, "transition_features": "force", "custom_features": false,
      "state_names": ["x", "y", "z"], "wrench_names": ["fx", "fy", "fz"],
      "feature_names": ["fx", "fy", "fz", "1"],
-     "hyperparameters": {"l2": 1.0, "ridge": 0.01, "covariance_floor": 1e-06},
-     "options": {"wrench_observation": true, "wrench_min_std": 0.2, "mirror": null, "ordered": true,
-                 "min_duration": 10},
+     "hyperparameters": {"l2": 1.0, "ridge": 1.0, "covariance_floor": 1e-06},
+     "options": {"wrench_observation": true, "wrench_min_std": 0.2, "wrench_dof": 4.0, "mirror": null,
+                 "ordered": true, "min_duration": 1, "sticking": true, "dynamics_order": 2, "init": "auto"},
      "dtype": "float64",
      "fit": {"log_likelihood": ..., "converged": true, "iterations": 12, "restarts": 3, "method": "em", ...},
      "extras": {...}, "extra_tensors": ["extras.stiffness", ...]}
@@ -33,10 +33,9 @@ anything the header describes is allocated:
   most :data:`MAX_HEADER_BYTES` and within the file, and the JSON header is
   nested at most :data:`MAX_JSON_DEPTH` deep;
 - its header: every entry of the right type, every hyperparameter and option in
-  its range (``l2 >= 0``, ``ridge > 0``, ``covariance_floor > 0``, ``n_phases``,
-  ``min_duration`` and ``dynamics_order`` within :data:`MAX_PHASES`,
-  :data:`MAX_MIN_DURATION` and :data:`MAX_DYNAMICS_ORDER`, ``wrench_dof > 0``,
-  ``wrench_min_std >= 0``);
+  its range (``n_phases`` within :data:`MAX_PHASES`, every option and hyperparameter
+  as :data:`phasemodels.config.OPTIONS` declares it: ``l2 >= 0``, ``ridge > 0``,
+  ``wrench_dof > 0``, ``min_duration`` and ``dynamics_order`` bounded, ...);
 - the size of the model the header describes against the file's tensors, before
   it is built: its transition weights and dynamics coefficients alone must not
   outnumber the values the file holds (:func:`_check_model_size`), so a small file
@@ -73,6 +72,8 @@ from safetensors.torch import save_file
 
 from inference import EMResult
 
+from .config import OPTIONS, ModelConfig, from_header
+from .exceptions import ModelFileError
 from .features import BUILTIN, FeatureFunction, resolve_features
 from .files import write_atomically
 from .model import InputDrivenARHMM
@@ -83,39 +84,21 @@ EXTRAS_PREFIX = "extras."
 CHECKSUM_PREFIX = "sha256:"
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 SAFETENSORS_DTYPES = {torch.float64: "F64", torch.float32: "F32", torch.bool: "BOOL", torch.int64: "I64", torch.int32: "I32"}
-# Hyperparameters and the bound each must be above (``l2`` may be 0: no prior on the
-# transition weights; ``ridge`` and ``covariance_floor`` scale priors that keep the M-step's
-# matrices invertible, so they must be positive).
-HYPERPARAMETERS = {"l2": (0.0, True), "ridge": (0.0, False), "covariance_floor": (0.0, False)}
-# Constructor options that shape the model (stored when the model has them; those in
-# OPTIONAL_DEFAULTS only when they differ from their default, so that older readers read
-# files of models that do not use them).
-STRUCTURE_OPTIONS = {
-    "wrench_observation": (bool,),
-    "wrench_min_std": (int, float),
-    "wrench_dof": (int, float, type(None)),
-    "mirror": (str, type(None)),
-    "ordered": (bool,),
-    "min_duration": (int,),
-    "sticking": (bool,),
-    "dynamics_order": (int,),
-}
-OPTIONAL_DEFAULTS = {"wrench_min_std": 0.0, "wrench_dof": None, "min_duration": 1, "sticking": False, "dynamics_order": 1}
-MIRROR_AXES = ("x", "y", "z")
+# The header's entries of the configuration (phasemodels.config): the options that shape the
+# model and the hyperparameters of its priors. Every field is stored; a file written before
+# the configuration existed lacks those that were at the paper's values, which loading takes.
+HYPERPARAMETERS = tuple(name for name, option in OPTIONS.items() if option.stored == "hyperparameters")
+STRUCTURE_OPTIONS = tuple(name for name, option in OPTIONS.items() if option.stored == "options")
 # Sizes a model file may describe. The safetensors header of a model is a few kilobytes (its
 # JSON extras, the impedance primitives, a few more); 16 MiB bounds what is read before the
-# file's own tensors are checked, and a header nests a few levels. The phases, coordinates and
-# dynamics order are bounded by the file's tensors, whose shapes must be the model's: these
-# bounds are for sanity (contact tasks have a handful of phases, a pose and a wrench 6 or 7
-# coordinates each, a phase's dynamics look back two or three samples). No tensor has the
-# minimum phase duration's size, but inference expands every phase into that many states:
-# 10,000 samples are 10 s at the 1 kHz of FRI, longer than any phase a demonstration shows.
+# file's own tensors are checked, and a header nests a few levels. The phases and coordinates
+# are bounded by the file's tensors, whose shapes must be the model's: these bounds are for
+# sanity (contact tasks have a handful of phases, a pose and a wrench 6 or 7 coordinates
+# each); the configuration bounds the dynamics order and the minimum duration.
 MAX_HEADER_BYTES = 16 * 2**20
 MAX_JSON_DEPTH = 32
 MAX_PHASES = 1000
 MAX_COORDINATES = 256
-MAX_DYNAMICS_ORDER = 32
-MAX_MIN_DURATION = 10_000
 # The smallest variance of a fitted covariance, relative to its covariance floor Psi (the
 # component's ``prior_scale``, ``covariance_floor`` times the data's variance): every M-step
 # gives (scatter + Psi) / W >= Psi / W (:mod:`inference.regression`; the Student t's and the
@@ -137,20 +120,6 @@ __all__ = [
 ]
 
 
-class ModelFileError(ValueError):
-    """A model file that cannot be written or read; the message is one line and starts with the path.
-
-    Attributes:
-        path: the file.
-        problem: the description without the path, its whitespace (also any newline of a
-            library's message it quotes) collapsed to single spaces.
-    """
-
-    def __init__(self, path: str | os.PathLike, problem: str) -> None:
-        self.path, self.problem = str(path), " ".join(problem.split())
-        super().__init__(f"{self.path}: {self.problem}")
-
-
 @dataclass(frozen=True)
 class ModelHeader:
     """What a model file says besides the model's parameters.
@@ -162,9 +131,11 @@ class ModelHeader:
         transition_features: the feature function's name.
         custom_features: whether that function is a user callable (not built in).
         state_names, wrench_names, feature_names: the layout the model was fitted on.
-        hyperparameters: ``l2``, ``ridge``, ``covariance_floor``.
-        options: the structural constructor options (``wrench_observation``, ``wrench_min_std``, ``wrench_dof``,
-            ``mirror``, ``ordered``, ``min_duration``, ``sticking``, ``dynamics_order``).
+        hyperparameters: ``l2``, ``ridge``, ``covariance_floor``, as stored.
+        options: the structural options as stored (``wrench_observation``, ``sticking``, ...;
+            a file written before the configuration existed holds only those that differ
+            from the paper's model).
+        config: the model's whole :class:`~phasemodels.config.ModelConfig`.
         dtype: ``"float64"`` or ``"float32"``.
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).
@@ -181,6 +152,7 @@ class ModelHeader:
     feature_names: tuple[str, ...]
     hyperparameters: dict[str, float]
     options: dict[str, Any]
+    config: ModelConfig
     dtype: str
     fit: dict[str, Any] = field(default_factory=dict)
     extras: dict[str, Any] = field(default_factory=dict)
@@ -282,12 +254,8 @@ def save_model(
         "state_names": list(model.state_names),
         "wrench_names": list(model.wrench_names),
         "feature_names": list(model.feature_names),
-        "hyperparameters": {name: float(getattr(model, name)) for name in HYPERPARAMETERS},
-        "options": {
-            name: getattr(model, name)
-            for name in STRUCTURE_OPTIONS
-            if hasattr(model, name) and getattr(model, name) != OPTIONAL_DEFAULTS.get(name, object())
-        },
+        "hyperparameters": {name: model.config.to_dict()[name] for name in HYPERPARAMETERS},
+        "options": {name: model.config.to_dict()[name] for name in STRUCTURE_OPTIONS},
         "dtype": dtype,
         "fit": dict(fit_summary or {}),
         "extras": dict(extras or {}),
@@ -360,6 +328,7 @@ def load_model(
         feature_names=tuple(header["feature_names"]),
         hyperparameters=dict(header["hyperparameters"]),
         options=dict(header["options"]),
+        config=model.config,
         dtype=header["dtype"],
         fit=header["fit"],
         extras=header["extras"],
@@ -471,36 +440,26 @@ def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
 
 
 def _check_hyperparameters(path: Path, hyperparameters: Mapping[str, Any]) -> None:
-    """Every hyperparameter present, a finite number above its bound, and no other entry."""
+    """Every hyperparameter known and in its range (:data:`phasemodels.config.OPTIONS`)."""
     unknown = sorted(set(hyperparameters) - set(HYPERPARAMETERS))
     if unknown:
         raise ModelFileError(path, f"the header's hyperparameters {_short(unknown)} are not known hyperparameters")
-    for name, (bound, inclusive) in HYPERPARAMETERS.items():
-        value = hyperparameters.get(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ModelFileError(path, f"the header's hyperparameter {name!r} is {_short(value)}, expected a finite number")
-        if not (value >= bound if inclusive else value > bound):
-            kind = "non-negative" if inclusive else "positive"
-            raise ModelFileError(path, f"the header's hyperparameter {name!r} is {value!r}; it must be {kind}")
+    for name, value in hyperparameters.items():
+        if not OPTIONS[name].accepts(value):
+            raise ModelFileError(
+                path, f"the header's hyperparameter {name!r} is {_short(value)}; it must be {OPTIONS[name].expected()}"
+            )
 
 
 def _check_options(path: Path, options: Mapping[str, Any]) -> None:
-    """Every option known, of its type and in its range (combinations are the model constructor's to refuse)."""
+    """Every option known and in its range (:data:`phasemodels.config.OPTIONS`; combinations are the
+    configuration's to refuse)."""
     for name, value in options.items():
-        if name not in STRUCTURE_OPTIONS or not isinstance(value, STRUCTURE_OPTIONS[name]) or (
-            isinstance(value, bool) and bool not in STRUCTURE_OPTIONS[name]
-        ):
+        if name not in STRUCTURE_OPTIONS:
             raise ModelFileError(path, f"the header's option {_short(name)} = {_short(value)} is not a known model option")
-    ranges = {
-        "wrench_min_std": (lambda v: math.isfinite(v) and v >= 0, "a finite non-negative number"),
-        "wrench_dof": (lambda v: v is None or (math.isfinite(v) and v > 0), "null or a finite positive number"),
-        "mirror": (lambda v: v is None or v in MIRROR_AXES, f"null or one of {list(MIRROR_AXES)}"),
-        "min_duration": (lambda v: 1 <= v <= MAX_MIN_DURATION, f"an integer from 1 to {MAX_MIN_DURATION}"),
-        "dynamics_order": (lambda v: 1 <= v <= MAX_DYNAMICS_ORDER, f"an integer from 1 to {MAX_DYNAMICS_ORDER}"),
-    }
-    for name, (accept, expected) in ranges.items():
-        if name in options and not accept(options[name]):
-            raise ModelFileError(path, f"the header's option {name!r} is {_short(options[name])}; it must be {expected}")
+        if not OPTIONS[name].accepts(value):
+            expected = OPTIONS[name].expected().replace(" or None", " or null")
+            raise ModelFileError(path, f"the header's option {name!r} is {_short(value)}; it must be {expected}")
 
 
 def _check_model_size(path: Path, header: dict[str, Any], found: Mapping[str, tuple]) -> None:
@@ -541,9 +500,9 @@ def _empty_model(path: Path, header: dict[str, Any], transition_features: Featur
         if transition_features is not None:
             raise ModelFileError(path, f"uses the built-in transition features {name!r}; do not pass transition_features=")
         features = BUILTIN[name]
-    hyper = {key: float(header["hyperparameters"][key]) for key in HYPERPARAMETERS}
     try:
-        model = InputDrivenARHMM(header["n_phases"], features, dtype=DTYPES[header["dtype"]], **hyper, **header["options"])
+        config = from_header(header["options"], header["hyperparameters"], features if header["custom_features"] else name)
+        model = InputDrivenARHMM(header["n_phases"], preset=config, dtype=DTYPES[header["dtype"]])
         model.build(header["state_names"], header["wrench_names"], feature_dim=len(header["feature_names"]))
         names = model.feature_names
     except (ValueError, TypeError, RuntimeError) as error:

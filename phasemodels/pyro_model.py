@@ -54,8 +54,22 @@ from inference import HMMPotentials
 from .model import InputDrivenARHMM, PreparedData
 from .wrench_observation import WrenchObservation
 
+# The options the Pyro model cannot represent yet, and the value each must have: its sites
+# are first-order dynamics over the phases (no sticking or duration sub-states), and the
+# wrench term's eigenvalue floor is an M-step constraint that no site's support expresses.
+REQUIRED_VALUES = {"min_duration": 1, "sticking": False, "dynamics_order": 1, "wrench_min_std": 0.0}
 OFFSET_PRIOR_SCALE = 10.0  # increment stds: the offset prior is weak (EM's is flat)
 NOISE_PRIOR_SCALE = 1.0  # increment stds: no phase is noisier than all increments together
+
+
+def unsupported_options(config) -> str | None:
+    """What in a :class:`~phasemodels.config.ModelConfig` the Pyro model cannot honour, in words, or None."""
+    names = [name for name, value in REQUIRED_VALUES.items() if getattr(config, name) != value]
+    if not names:
+        return None
+    refused = ", ".join(f"{name}={getattr(config, name)!r}" for name in names)
+    needed = ", ".join(f"{name}={REQUIRED_VALUES[name]!r}" for name in names)
+    return f"{refused} not supported (it needs {needed})"
 
 
 class LogDensity(dist.TorchDistribution):

@@ -28,7 +28,7 @@ def reference_model(n_phases: int = 3, noise_std: float = NOISE_STD, sharpness: 
     as a quadratic-free hinge of ``f_z`` about the midpoints, offset so that
     staying is preferred unless the force clearly says otherwise.
     """
-    model = InputDrivenARHMM(n_phases, "force").build(("x", "y", "z"), ("fx", "fy", "fz"))
+    model = InputDrivenARHMM(n_phases, "force", preset="paper").build(("x", "y", "z"), ("fx", "fy", "fz"))
     k = n_phases
     angles = np.linspace(0, 2 * np.pi, k, endpoint=False)
     velocity = np.stack([0.04 * np.cos(angles), 0.04 * np.sin(angles), -0.02 * np.ones(k)], -1)

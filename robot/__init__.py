@@ -21,7 +21,6 @@ from robot.primitives import (
 )
 from robot.safety import SafetyLimits
 from robot.sequencer import PhaseDecider, RunLog, Sequencer
-from robot.simulated_batch import SimulatedBatch, run_batch
 
 __all__ = [
     "Backend",
@@ -33,7 +32,6 @@ __all__ = [
     "RunLog",
     "SafetyLimits",
     "Sequencer",
-    "SimulatedBatch",
     "compliant_stiffness",
     "fri",
     "learn_primitive",
@@ -41,7 +39,6 @@ __all__ = [
     "phase_order",
     "primitives_from_dict",
     "primitives_to_dict",
-    "run_batch",
     "sim",
 ]
 

@@ -29,13 +29,14 @@ import threading
 import time
 import warnings
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from .evaluation import identifiable_options
+from phasemodels.exceptions import CommandError
+
 from .safety import DEFAULT_WORKSPACE_MARGIN, SafetyLimits
+from .sim.model_options import task_options
 
 __all__ = [
     "DEMO_MODEL_OPTIONS",
@@ -51,14 +52,10 @@ __all__ = [
 TASKS = ("valley", "corner", "hose")
 # Model options for the demo's valley (phasemodels.InputDrivenARHMM): the wrench term
 # and the x-mirror make the left and right plate one phase, 'ordered' keeps the
-# phases in task order (robot.evaluation.identifiable_options).
-DEMO_MODEL_OPTIONS: dict[str, Any] = identifiable_options("valley")
+# phases in task order (the contact preset, robot.sim.model_options.task_options).
+DEMO_MODEL_OPTIONS: dict[str, Any] = task_options("valley")
 DEMO_LEARNING_DEMOS, DEMO_EVALUATION_DEMOS, DEMO_RUNS_PER_SIDE = 2, 4, 3
 DEMO_MAX_PHASES, DEMO_RESTARTS, DEMO_MAX_ITER, DEMO_PERTURBATION = 5, 2, 100, 0.02
-
-
-class CommandError(ValueError):
-    """Bad input to ``reproduce`` or ``demo`` (exit status 2)."""
 
 
 def attach_primitives(model, demos: Sequence, **learn_options) -> dict[str, Any]:
@@ -310,7 +307,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from robot.report import force_figure, path_figure, phase_figure, write_summary
     from robot.sequencer import Sequencer
     from robot.sim import ValleyScene, simulate_demonstrations
-    from robot.simulated_batch import SimulatedBatch, run_batch
+    from robot.sim.batch import SimulatedBatch, run_batch
 
     out = check_output_directory(args.out)
     existing = [out / name for name in DEMO_FILES if (out / name).exists()]

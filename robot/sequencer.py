@@ -231,7 +231,7 @@ class Sequencer:
             ``state_names``/``wrench_names`` (an :class:`phasemodels.InputDrivenARHMM`).
         primitives: one :class:`ImpedancePrimitive` per phase, indexed by phase.
         backend: the robot (:class:`robot.backend.Backend`); ``None`` when the sequencer
-            is only stepped by :func:`robot.simulated_batch.run_batch`.
+            is only stepped by :func:`robot.sim.batch.run_batch`.
         limits: the :class:`SafetyLimits`.
         phase_order: the phases in task order; default from the primitives'
             ``info["order_time"]`` (phases without one last), else ``0..K-1``.

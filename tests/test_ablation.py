@@ -1,4 +1,4 @@
-"""robot.ablation: a tiny force-vs-state ablation runs, writes its files, and resumes."""
+"""experiments.ablation: a tiny force-vs-state ablation runs, writes its files, and resumes."""
 
 from __future__ import annotations
 
@@ -8,8 +8,10 @@ import math
 import pandas as pd
 import pytest
 
-from robot.ablation import METRICS, MODELS, add_ablate_arguments, margins, model_options, run_ablate, summarise
-from robot.evaluation import identifiable_options
+from experiments.ablation import METRICS, MODELS, add_ablate_arguments, margins, model_options, run_ablate, summarise
+from phasemodels import InputDrivenARHMM
+from phasemodels.config import PRESETS
+from robot.sim.model_options import task_options
 
 
 def _arguments(out) -> argparse.Namespace:
@@ -92,11 +94,14 @@ def test_margins_pair_the_seeds_and_test_the_median():
 
 @pytest.mark.parametrize("task", ["valley", "corner"])
 def test_the_no_wrench_term_model_is_the_identifiable_one_without_its_wrench_term(task):
-    identifiable = identifiable_options(task)
-    without = model_options(task, "no-wrench-term")
-    assert identifiable["wrench_observation"] and "wrench_observation" not in without
-    assert without == {k: v for k, v in identifiable.items() if not k.startswith("wrench_")}
-    assert model_options(task, "identifiable") == identifiable and model_options(task, "paper") == {}
+    def config(model):
+        return InputDrivenARHMM(2, **model_options(task, model)).config
+
+    identifiable, without = config("identifiable"), config("no-wrench-term")
+    assert identifiable == PRESETS["contact"].replace(**task_options(task)) and identifiable.wrench_observation
+    assert without == identifiable.replace(wrench_observation=False)
+    assert (without.wrench_min_std, without.wrench_dof) == (0.0, None)
+    assert config("paper") == PRESETS["paper"]
     assert set(MODELS) == {"paper", "identifiable", "no-wrench-term"}
     with pytest.raises(ValueError, match="model must be one of"):
         model_options(task, "identifable")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
@@ -14,22 +13,11 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 import inference
+from helpers.processes import run_cli
 from phasemodels.io import load_demonstrations, save_demonstrations
 from phasemodels.model import InputDrivenARHMM
 from phasemodels.modelfile import load_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def phasemodels(*arguments, cwd):
-    """Run ``python -m phasemodels.cli ARGUMENTS`` and return the completed process."""
-    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
-    return subprocess.run(
-        [sys.executable, "-m", "phasemodels.cli", *map(str, arguments)],
-        cwd=cwd, env=environment, capture_output=True, text=True, timeout=300,
-    )
-
 
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
@@ -37,7 +25,7 @@ def workspace(tmp_path_factory):
     directory = tmp_path_factory.mktemp("cli")
     paths = save_demonstrations(sample_demonstrations(reference_model(2), 2, 300, seed=0), directory)
     model_path = directory / "model.safetensors"
-    fit = phasemodels("fit", *paths, "--phases", 2, "--restarts", 1, "--seed", 0, "--out", model_path, cwd=directory)
+    fit = run_cli("fit", *paths, "--phases", 2, "--restarts", 1, "--seed", 0, "--out", model_path, cwd=directory)
     assert fit.returncode == 0, fit.stderr
     return directory, paths, model_path
 
@@ -45,18 +33,18 @@ def workspace(tmp_path_factory):
 def test_fit_save_load_segment_matches_the_python_api(workspace):
     directory, paths, model_path = workspace
     labels = directory / "labels.csv"
-    result = phasemodels("segment", model_path, paths[0], "--out", labels, cwd=directory)
+    result = run_cli("segment", model_path, paths[0], "--out", labels, cwd=directory)
     assert result.returncode == 0, result.stderr
     table = pd.read_csv(labels)
     assert list(table.columns) == ["time", "phase", "filtered_phase", "p_0", "p_1"]
     demos = load_demonstrations(paths)
     demo = demos[0]
     assert len(table) == demo.num_samples
-    # The same fit done in Python: same data, seed and restarts.
+    # The same fit done in Python: same data, seed and restarts, the default (contact) model on both sides.
     model = InputDrivenARHMM(2)
     inference.fit_em(model, demos, restarts=1, seed=0)
     loaded, header = load_model(model_path)
-    assert header.fit["restarts"] == 1 and header.fit["method"] == "em"
+    assert header.fit["restarts"] == 1 and header.fit["method"] == "em" and header.config.preset_name() == "contact"
     for reference in (model, loaded):
         gamma = inference.posterior(reference, demo).gamma.numpy()
         expected = np.concatenate([gamma, gamma[-1:]])  # the last sample repeats the last step
@@ -68,7 +56,7 @@ def test_fit_save_load_segment_matches_the_python_api(workspace):
     np.testing.assert_array_equal(table["filtered_phase"].to_numpy(), np.append(online, online[-1]))
     np.testing.assert_array_equal(table["time"].to_numpy(), demo.time)
     # Without --out the same CSV goes to standard output.
-    printed = phasemodels("segment", model_path, paths[0], cwd=directory)
+    printed = run_cli("segment", model_path, paths[0], cwd=directory)
     assert printed.returncode == 0 and printed.stdout == labels.read_text()
 
 
@@ -76,7 +64,7 @@ def test_select_prints_the_table_and_picks_the_true_k(workspace):
     directory, paths, _ = workspace
     plot = directory / "selection.png"
     # 30 iterations bound the time of the over-fitted K = 3, whose BIC is far behind either way.
-    result = phasemodels(
+    result = run_cli(
         "select", *paths, "--max-phases", 3, "--restarts", 1, "--max-iter", 30, "--plot", plot, cwd=directory
     )
     assert result.returncode == 0, result.stderr
@@ -91,7 +79,7 @@ def test_select_prints_the_table_and_picks_the_true_k(workspace):
 def test_fit_never_overwrites_without_force(workspace):
     directory, paths, model_path = workspace
     before = model_path.read_bytes()
-    result = phasemodels("fit", paths[0], "--phases", 1, "--out", model_path, cwd=directory)
+    result = run_cli("fit", paths[0], "--phases", 1, "--out", model_path, cwd=directory)
     assert result.returncode == 2
     assert result.stderr.strip() == f"phasemodels fit: error: {model_path}: exists already; pass --force to replace it"
     assert model_path.read_bytes() == before
@@ -176,7 +164,7 @@ def test_bad_demonstration_gives_one_line_and_no_output(workspace, kind, tmp_pat
     text, where = _bad_demo(kind)
     bad = _write(tmp_path, "bad.csv", text)
     out = tmp_path / "labels.csv"
-    result = phasemodels("segment", model_path, bad, "--out", out, cwd=tmp_path)
+    result = run_cli("segment", model_path, bad, "--out", out, cwd=tmp_path)
     _assert_bad_input(result, str(bad), where.replace(" and ", ", "))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]  # no output, no temporary file
 
@@ -196,7 +184,7 @@ def test_bad_input_of_fit_leaves_no_model(workspace, tmp_path):
     text, _ = _bad_demo("nan")
     bad = _write(tmp_path, "bad.csv", text)
     out = tmp_path / "model.safetensors"
-    result = phasemodels("fit", paths[0], bad, "--phases", 2, "--out", out, cwd=tmp_path)
+    result = run_cli("fit", paths[0], bad, "--phases", 2, "--out", out, cwd=tmp_path)
     _assert_bad_input(result, str(bad), "column 'y', row 3")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]
 
@@ -216,7 +204,7 @@ def test_bad_model_file_gives_one_line_and_no_output(workspace, kind, tmp_path):
         save_file(tensors, str(bad), metadata=metadata)
         where = "version '2'"
     out = tmp_path / "labels.csv"
-    result = phasemodels("segment", bad, paths[0], "--out", out, cwd=tmp_path)
+    result = run_cli("segment", bad, paths[0], "--out", out, cwd=tmp_path)
     _assert_bad_input(result, str(bad), where)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
 
@@ -252,8 +240,8 @@ def _main_fails(argv, capsys, *fragments):
 def test_phase_counts_beyond_what_the_data_support_are_refused(small_demos, tmp_path, capsys, arguments, option):
     command, *options = arguments
     out = ["--out", tmp_path / "model.safetensors"] if command == "fit" else []
-    # 238 steps of 3 values observed: 714 values; 11 phases have 777 free parameters.
-    _main_fails([command, *small_demos, *options, *out], capsys, option, "support at most 10 phases", "777 free parameters")
+    # The paper's model: 238 steps of 3 values observed: 714 values; 11 phases have 777 free parameters.
+    _main_fails([command, *small_demos, "--preset", "paper", *options, *out], capsys, option, "support at most 10 phases", "777 free parameters")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -261,8 +249,8 @@ def test_phase_bound_counts_memory_too(small_demos):
     from phasemodels.selection import max_supported_phases
 
     demos = load_demonstrations(small_demos)
-    assert max_supported_phases(demos).phases == 10
-    bound = max_supported_phases(demos, memory_bytes=10**6)
+    assert max_supported_phases(demos, preset="paper").phases == 10
+    bound = max_supported_phases(demos, memory_bytes=10**6, preset="paper")
     assert bound.phases < 10 and "GB for the E-step's tensors" in bound.reason
 
 
@@ -293,7 +281,8 @@ def test_select_force_replaces_only_its_plot(small_demos, tmp_path, capsys):
 
     plot = tmp_path / "bic.png"
     plot.write_text("an old plot")
-    argv = ["select", *small_demos, "--max-phases", "1", "--restarts", "1", "--max-iter", "5", "--plot", str(plot)]
+    argv = ["select", *small_demos, "--preset", "paper", "--max-phases", "1", "--restarts", "1", "--max-iter", "5",
+            "--plot", str(plot)]
     _main_fails(argv, capsys, f"{plot}: exists already")
     assert plot.read_text() == "an old plot"
     assert main(argv + ["--force"]) == 0

@@ -12,8 +12,6 @@ import inference
 from inference import dispatch
 from inference.softmax_regression import _newton_statistics
 
-torch.set_default_dtype(torch.float64)
-
 
 @pytest.fixture(autouse=True)
 def compiled_for_small_inputs(monkeypatch):

@@ -1,16 +1,15 @@
 """The identifiability components: exact densities, exact posteriors, optimal M-steps."""
 
-import itertools
 import math
 
 import numpy as np
 import pytest
 import torch
-from scipy.stats import multivariate_normal, multivariate_t
 
 import inference
 import phasemodels as pm
-from phasemodels.synthetic import reference_model, sample_demonstrations
+from helpers.enumeration import enumerate_paths
+from helpers.models import complete_data_objective, fitted_model, reference_log_joint
 from phasemodels.wrench_observation import WrenchObservation
 
 CONFIGS = {
@@ -25,51 +24,6 @@ CONFIGS = {
 }
 
 
-def fitted_model(options, num_phases=3, seed=0):
-    demos = sample_demonstrations(reference_model(num_phases), 2, 200, seed=seed)
-    model = pm.InputDrivenARHMM(num_phases, **options)
-    inference.fit_em(model, demos, restarts=1, seed=seed, max_iter=5, tol=1.0)
-    return model, demos
-
-
-def reference_log_joint(model, demo, path):
-    """log p(path, data) from the model's definition, written with numpy and scipy only."""
-    state, wrench, goal = demo.state, demo.wrench, demo.state[-1]
-    dyn, trans = model.dynamics, model.transitions
-    allowed = trans.allowed.numpy()
-    total = 0.0
-    for t, phase in enumerate(path):
-        sign = 1.0
-        if model.mirror is not None:
-            sign = 1.0 if goal[0] - state[t, 0] >= 0 else -1.0
-        flip = np.array([sign, 1.0, 1.0])
-        s_now = goal + flip * (state[t] - goal)
-        s_next = goal + flip * (state[t + 1] - goal)
-        w = flip * wrench[t]
-        phi = np.append(w, 1.0)
-        if t == 0:
-            logits = trans.initial_weights.numpy() @ phi
-            total += logits[phase] - np.logaddexp.reduce(logits)
-        else:
-            logits = np.where(allowed[path[t - 1]], trans.transition_weights.numpy()[path[t - 1]] @ phi, -np.inf)
-            total += logits[phase] - np.logaddexp.reduce(logits)
-        mean = dyn.transition_matrix[phase].numpy() @ s_now + dyn.input_matrix[phase].numpy() @ np.append(w, 1.0)
-        for j in range(1, dyn.order):  # the increment j steps back, zero before the first sample
-            earlier = state[t - j + 1] - state[t - j] if t >= j else np.zeros(3)
-            mean = mean + dyn.lag_matrix[phase, :, 3 * (j - 1) : 3 * j].numpy() @ (flip * earlier)
-        total += multivariate_normal(mean, dyn.covariance[phase].numpy()).logpdf(s_next)
-        if model.wrench_observation:
-            observation = model.emissions[1]
-            c, log_jacobian = observation.contact_coordinates(torch.as_tensor(w))
-            mean, covariance = observation.mean[phase].numpy(), observation.covariance[phase].numpy()
-            if observation.dof is None:
-                total += multivariate_normal(mean, covariance).logpdf(c.numpy())
-            else:
-                total += multivariate_t(mean, covariance, df=observation.dof).logpdf(c.numpy())
-            total += float(log_jacobian)
-    return total
-
-
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_posteriors_match_enumeration_of_the_model_definition(name):
     model, demos = fitted_model(CONFIGS[name], num_phases=2)
@@ -78,13 +32,8 @@ def test_posteriors_match_enumeration_of_the_model_definition(name):
     state[:-1, 0] = state[-1, 0] + 2e-3 * (-1.0) ** np.arange(6)
     demo = pm.Demonstration(demos[0].time[:7], state, demos[0].wrench[:7], name="short")
     posterior = inference.posterior(model, demo)
-    paths = list(itertools.product(range(2), repeat=demo.num_samples - 1))
-    scores = np.array([reference_log_joint(model, demo, p) for p in paths])
-    log_z = np.logaddexp.reduce(scores)
-    weights = np.exp(scores - log_z)
-    gamma = np.zeros((demo.num_samples - 1, 2))
-    for path, weight in zip(paths, weights):
-        gamma[np.arange(len(path)), path] += weight
+    enumeration = enumerate_paths(lambda path: reference_log_joint(model, demo, path), 2, demo.num_samples - 1)
+    log_z, gamma = enumeration.log_z, enumeration.gamma(2)
     # Float64 densities of order 10-100 nats: round-off far below 1e-8.
     assert abs(float(posterior.log_likelihood) - log_z) < 1e-8 * abs(log_z)
     np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
@@ -102,8 +51,6 @@ def test_contact_coordinates_log_jacobian_is_exact():
 
 @pytest.mark.parametrize("name", ["wrench", "ordered", "all", "order3+mirror"])
 def test_m_step_maximises_the_expected_objective_with_components(name):
-    from test_m_steps import complete_data_objective
-
     model, demos = fitted_model(CONFIGS[name])
     data = model.prepare(demos)
     posterior = inference.forward_backward(model.potentials(data))

@@ -8,9 +8,9 @@ import torch
 
 import inference
 import phasemodels as pm
+from helpers.processes import run_cli
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import force_profile, reference_model
-from test_cli import phasemodels
 
 # Phase 0 carries 60 % of its last increment into the next step, phase 1 reverses 40 % of it.
 TRUE_LAGS = (0.6, -0.4)
@@ -19,7 +19,7 @@ TRUE_LAGS = (0.6, -0.4)
 def second_order_truth(noise_std: float = 1e-4) -> pm.InputDrivenARHMM:
     """The two-phase synthetic reference model with a velocity term C_k = c_k I per phase."""
     first = reference_model(2, noise_std=noise_std)
-    truth = pm.InputDrivenARHMM(2, "force", dynamics_order=2).build(("x", "y", "z"), ("fx", "fy", "fz"))
+    truth = pm.InputDrivenARHMM(2, "force", dynamics_order=2, preset="paper").build(("x", "y", "z"), ("fx", "fy", "fz"))
     state = first.state_dict()
     state["emissions.0.lag_matrix"] = torch.stack([c * torch.eye(3, dtype=torch.float64) for c in TRUE_LAGS])
     state["emissions.0.prior_precision"] = torch.zeros(9, dtype=torch.float64)
@@ -51,7 +51,7 @@ def test_samples_follow_the_second_order_recursion():
 def test_em_recovers_the_velocity_terms_and_never_decreases():
     truth = second_order_truth()
     demos = sampled(truth, 2, 600, seed=1)
-    model = pm.InputDrivenARHMM(2, "force", dynamics_order=2)
+    model = pm.InputDrivenARHMM(2, "force", dynamics_order=2, preset="paper")
     with warnings.catch_warnings():
         warnings.simplefilter("error", inference.LikelihoodDecreaseWarning)
         result = inference.fit_em(model, demos, restarts=2, seed=0)
@@ -75,19 +75,19 @@ def test_em_recovers_the_velocity_terms_and_never_decreases():
 def test_model_file_round_trip_flag_and_refusals(tmp_path):
     truth = second_order_truth()
     demos = sampled(truth, 2, 200, seed=2)
-    model = pm.InputDrivenARHMM(2, "force", dynamics_order=2)
+    model = pm.InputDrivenARHMM(2, "force", dynamics_order=2, preset="paper")
     inference.fit_em(model, demos, restarts=1, seed=0, max_iter=5, tol=1.0)
     loaded, header = load_model(save_model(model, tmp_path / "order2.safetensors"))
     assert header.options["dynamics_order"] == 2 and loaded.dynamics_order == 2
     assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
-    first = pm.InputDrivenARHMM(2, "force")
+    first = pm.InputDrivenARHMM(2, "force", preset="paper")
     inference.fit_em(first, demos, restarts=1, seed=0, max_iter=5, tol=1.0)
     _, header = load_model(save_model(first, tmp_path / "order1.safetensors"))
     assert "dynamics_order" not in header.options  # first-order files read as before
     pm.save_demonstrations(demos, tmp_path / "demos")
     files = sorted(str(p) for p in (tmp_path / "demos").iterdir())
     out = tmp_path / "fitted.safetensors"
-    done = phasemodels("fit", *files, "--phases", "2", "--dynamics-order", "2", "--ridge", "1", "--restarts", "1",
+    done = run_cli("fit", *files, "--phases", "2", "--dynamics-order", "2", "--ridge", "1", "--restarts", "1",
                        "--max-iter", "5", "--no-primitives", "--out", str(out), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     header = load_model(out)[1]
@@ -95,10 +95,10 @@ def test_model_file_round_trip_flag_and_refusals(tmp_path):
     bad_flags = {"order": ["--dynamics-order", "0"], "first-order": ["--dynamics-order", "2", "--method", "svi"],
                  "positive number": ["--ridge", "0"]}
     for message, bad in bad_flags.items():
-        refused = phasemodels("fit", *files, "--phases", "2", *bad, "--out", str(tmp_path / "no.safetensors"), cwd=tmp_path)
+        refused = run_cli("fit", *files, "--phases", "2", *bad, "--out", str(tmp_path / "no.safetensors"), cwd=tmp_path)
         assert refused.returncode == 2 and message in refused.stderr and not (tmp_path / "no.safetensors").exists()
     with pytest.raises(NotImplementedError, match="first-order"):
         model.pyro_model(demos)
     for value in (0, 1.5, True):
         with pytest.raises(ValueError, match="dynamics_order"):
-            pm.InputDrivenARHMM(2, dynamics_order=value)
+            pm.InputDrivenARHMM(2, dynamics_order=value, preset="paper")

@@ -25,7 +25,7 @@ def sampled():
 @pytest.fixture(scope="module")
 def fitted(sampled):
     truth, demos = sampled
-    model = pm.InputDrivenARHMM(3)
+    model = pm.InputDrivenARHMM(3, preset="paper")
     result = inference.fit_em(model, demos, restarts=2, seed=0)
     return model, result
 
@@ -39,7 +39,7 @@ def stacked_accuracy(model, demos):
 
 def test_em_never_decreases_the_objective(sampled):
     _, demos = sampled
-    model = pm.InputDrivenARHMM(3, l2=0.1)
+    model = pm.InputDrivenARHMM(3, l2=0.1, preset="paper")
     # A poor start (one restart, k-means on velocity and force) so that EM has work to do.
     result = inference.fit_em(model, demos[:2], restarts=1, seed=5, tol=1e-9)
     history = np.array(result.history)
@@ -77,7 +77,7 @@ def test_fit_is_the_same_in_millimetres(sampled, fitted):
     _, demos = sampled
     model, result = fitted
     scaled = [pm.Demonstration(d.time, 1000 * d.state, d.wrench, d.phase, d.name) for d in demos]
-    model_mm = pm.InputDrivenARHMM(3)
+    model_mm = pm.InputDrivenARHMM(3, preset="paper")
     result_mm = inference.fit_em(model_mm, scaled, restarts=2, seed=0)
     # Changing units multiplies each step's density by 1000^-m: an exact shift of the log-likelihood.
     shift = result.num_steps * 3 * math.log(1000.0)
@@ -87,7 +87,7 @@ def test_fit_is_the_same_in_millimetres(sampled, fitted):
 
 def test_restarts_keep_the_best(sampled):
     _, demos = sampled
-    model = pm.InputDrivenARHMM(3)
+    model = pm.InputDrivenARHMM(3, preset="paper")
     result = inference.fit_em(model, demos[:2], restarts=3, seed=2, tol=1e-4)
     assert result.restart_objectives[result.best_restart] == max(result.restart_objectives)
     assert abs(result.objective - max(result.restart_objectives)) < 1e-6 * abs(result.objective)
@@ -95,7 +95,7 @@ def test_restarts_keep_the_best(sampled):
 
 def test_non_convergence_warns_and_is_recorded(sampled):
     _, demos = sampled
-    model = pm.InputDrivenARHMM(3)
+    model = pm.InputDrivenARHMM(3, preset="paper")
     with pytest.warns(ConvergenceWarning):
         result = inference.fit_em(model, demos[:1], restarts=1, max_iter=1, tol=0.0)
     assert not result.converged
@@ -135,8 +135,8 @@ def test_long_demonstration_has_a_finite_log_likelihood(fitted):
 
 def test_results_are_reproducible(sampled):
     _, demos = sampled
-    a = inference.fit_em(pm.InputDrivenARHMM(3), demos[:2], restarts=2, seed=7)
-    b = inference.fit_em(pm.InputDrivenARHMM(3), demos[:2], restarts=2, seed=7)
+    a = inference.fit_em(pm.InputDrivenARHMM(3, preset="paper"), demos[:2], restarts=2, seed=7)
+    b = inference.fit_em(pm.InputDrivenARHMM(3, preset="paper"), demos[:2], restarts=2, seed=7)
     assert a.history == b.history
 
 

@@ -4,7 +4,6 @@ Every wait is bounded by a short timeout; ports are picked by binding to port 0.
 """
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -13,57 +12,10 @@ import time
 import numpy as np
 import pytest
 
+from helpers.fri import PUSH, HandController, commanding_measurement, exchange, make_backend
 from robot.backend import Backend
-from robot.fri import (
-    CARTESIAN_IMPEDANCE_FLAGS,
-    CommandDatagram,
-    FRIBackend,
-    FriControl,
-    FriQuality,
-    FriState,
-    MeasurementDatagram,
-    pose_to_frame,
-)
+from robot.fri import CARTESIAN_IMPEDANCE_FLAGS, FRIBackend, FriControl, FriQuality, FriState
 from robot.fri.fake import FakeController, Faults, PointMassPlant
-
-PUSH = np.array([5.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-
-
-def make_backend(**overrides) -> FRIBackend:
-    settings = dict(port=0, host="127.0.0.1", timeout=2.0, recovery_cycles=3)
-    settings.update(overrides)
-    return FRIBackend(**settings)
-
-
-class HandController:
-    """A bare controller socket: send chosen datagrams, receive whatever answer comes."""
-
-    def __init__(self, backend: FRIBackend) -> None:
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.socket.bind(("127.0.0.1", 0))
-        self.socket.settimeout(0.1)
-        self.target = backend.address
-
-    def send(self, data: bytes) -> None:
-        self.socket.sendto(data, self.target)
-
-    def receive(self) -> CommandDatagram | None:
-        try:
-            return CommandDatagram.decode(self.socket.recvfrom(2048)[0])
-        except TimeoutError:
-            return None
-
-    def close(self) -> None:
-        self.socket.close()
-
-
-def commanding_measurement(seq: int, **overrides) -> MeasurementDatagram:
-    # A 1 s period keeps the client's silence detection (3 periods) out of these hand-paced exchanges.
-    settings = dict(send_seq=seq, desired_msr_sample_time=1.0, state=FriState.CMD, quality=FriQuality.PERFECT,
-                    power=0x7F, control=FriControl.CART_IMPEDANCE,
-                    msr_cart_pos=pose_to_frame([0.5, 0.0, 0.25], [0, 0, 0, 1]))
-    settings.update(overrides)
-    return MeasurementDatagram(**settings)
 
 
 @pytest.fixture
@@ -73,17 +25,6 @@ def link():
     yield backend, controller
     controller.close()
     backend.close()
-
-
-def exchange(backend, controller, datagrams, wrench=PUSH):
-    """Send ``datagrams`` at once, let the client tick once and answer; return (tick result, answer)."""
-    for data in datagrams:
-        controller.send(data)
-    time.sleep(0.005)  # loopback delivery of all datagrams before the tick drains them
-    ticked = backend.tick()
-    if ticked:
-        backend.send(wrench)
-    return ticked, controller.receive()
 
 
 def test_fri_backend_implements_the_backend_protocol(link):

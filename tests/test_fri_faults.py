@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
+from helpers.fri import PUSH, HandController, commanding_measurement, exchange, make_backend
 from robot.backend import Ending
 from robot.fri import pose_to_frame
 from robot.safety import SafetyLimits
-from test_fri_client import PUSH, HandController, commanding_measurement, exchange, make_backend
 
 FAST = dict(desired_msr_sample_time=0.01)  # 10 ms cycles, as the KRC's
 LIMITS = SafetyLimits.box([0.4, -0.1, 0.2], [0.6, 0.1, 0.3], 0.1)

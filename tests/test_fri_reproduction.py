@@ -6,14 +6,12 @@ a real robot's setup), against a fake KRC in this process that drives the simula
 valley in real time (10 ms cycles).
 """
 
-import os
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -22,19 +20,19 @@ import pytest
 import inference
 import phasemodels as pm
 import robot
+from helpers.processes import child_environment
 from phasemodels.modelfile import save_model
 from robot.backend import RobotReading
 from robot.commands import EXIT_STATUS, attach_primitives
-from robot.evaluation import identifiable_options
 from robot.fri.fake import FakeController, Faults, Replayer
 from robot.primitives import primitives_from_dict
 from robot.safety import SafetyLimits
 from robot.sequencer import single_threaded_torch
 from robot.sim import Valley, simulate_demonstrations
+from robot.sim.model_options import task_options
 
 pytestmark = pytest.mark.slow
 
-ROOT = str(Path(__file__).resolve().parents[1])
 START_OFFSET = np.array([0.01, -0.01, 0.005])  # a start the demonstrations never had
 START = Valley.default_start("left") + START_OFFSET
 
@@ -42,7 +40,7 @@ START = Valley.default_start("left") + START_OFFSET
 @pytest.fixture(scope="module")
 def learned():
     demos = simulate_demonstrations("valley", 2, 0)
-    model = pm.InputDrivenARHMM(3, **identifiable_options("valley"))
+    model = pm.InputDrivenARHMM(3, **task_options("valley"))
     inference.fit_em(model, demos, restarts=2, seed=0)
     return model, attach_primitives(model, demos)
 
@@ -93,14 +91,13 @@ def reproduce(model_file, out, plant, *, faults=Faults(), listeners=(), during=N
     part of the run.
     """
     port = free_port()
-    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
     fake = FakeController(plant, ("127.0.0.1", port), cycle=plant.control_period, measurement_faults=faults,
                           command_faults=faults, seed=1, listeners=[listener(("127.0.0.1", port)) for listener in listeners])
     lines = []
     with subprocess.Popen(
         [sys.executable, "-m", "phasemodels.cli", "reproduce", str(model_file), "--fri", str(port),
          "--fri-bind", "127.0.0.1", "--out", str(out)],
-        env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=child_environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     ) as process:
         try:
             assert "listening" in process.stdout.readline()

@@ -12,9 +12,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import subprocess
-import sys
 from datetime import timedelta
 
 import numpy as np
@@ -26,13 +23,13 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 import inference
+from helpers.processes import run_cli
 from phasemodels import cli
 from phasemodels.io import save_demonstrations
 from phasemodels.model import InputDrivenARHMM
 from phasemodels.modelfile import HYPERPARAMETERS, STRUCTURE_OPTIONS, ModelFileError, load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Bounded runs: no example database in the checkout, and a deadline far above an example's
 # tens of milliseconds (a load, or a segmentation of 30 samples) that a loaded machine still meets.
 FUZZ = settings(
@@ -52,7 +49,7 @@ def valid(tmp_path_factory):
     """A small fitted model's file (with options in its header), its parts, and a demonstration file."""
     directory = tmp_path_factory.mktemp("fuzz")
     demos = sample_demonstrations(reference_model(2), 1, 30, seed=0)
-    model = InputDrivenARHMM(2, wrench_observation=True, ordered=True)
+    model = InputDrivenARHMM(2, wrench_observation=True, ordered=True, preset="paper")
     inference.fit_em(model, demos, restarts=1, seed=0)
     path = save_model(model, directory / "model.safetensors")
     (demo,) = save_demonstrations(demos, directory)
@@ -171,11 +168,7 @@ def test_console_script_refuses_a_damaged_model_in_one_line(valid):
     damaged[-5] ^= 0x40  # the last tensor's data, under the file's own checksum
     path = directory / "console.safetensors"
     path.write_bytes(bytes(damaged))
-    environment = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
-    result = subprocess.run(
-        [sys.executable, "-m", "phasemodels.cli", "segment", str(path), str(demo)],
-        cwd=directory, env=environment, capture_output=True, text=True, timeout=300,
-    )
+    result = run_cli("segment", path, demo, cwd=directory)
     assert result.returncode == 2, result.stderr
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr, result.stderr
     assert result.stderr == f"phasemodels segment: error: {path}: tensor data do not match the file's checksum (the file is damaged)\n"

@@ -17,7 +17,8 @@ every task, which guards the choice without the hour the full table takes.
 
 import pytest
 
-from robot.evaluation import bic_choice, evaluate_task, identifiable_options, task_phases
+from experiments.evaluation import bic_choice, evaluate_task, task_phases
+from robot.sim.model_options import task_options
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +28,7 @@ SEEDS = range(5)
 @pytest.mark.parametrize("task", ["valley", "corner", "hose"])
 def test_segmentation_of_unseen_demonstrations(task):
     for seed in SEEDS:
-        scores = evaluate_task(task, seed, identifiable_options(task))
+        scores = evaluate_task(task, seed, task_options(task))
         assert scores["smoothed_accuracy"] >= 0.95, (seed, scores)
         assert scores["filtered_accuracy"] >= 0.90, (seed, scores)
         assert scores["median_delay"] <= 0.05, (seed, scores)
@@ -38,4 +39,4 @@ def test_segmentation_of_unseen_demonstrations(task):
 @pytest.mark.parametrize("num_demos", [1, 2])
 @pytest.mark.parametrize("task", ["valley", "corner", "hose"])
 def test_bic_chooses_the_true_number_of_phases(task, num_demos):
-    assert bic_choice(task, 0, num_demos, identifiable_options(task)) == task_phases(task)
+    assert bic_choice(task, 0, num_demos, task_options(task)) == task_phases(task)

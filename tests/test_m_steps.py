@@ -5,10 +5,9 @@ import torch
 
 import inference
 import phasemodels as pm
+from helpers.models import complete_data_objective
 from inference import dispatch, fit_softmax_regression, linear_gaussian_log_prior, softmax_objective, weighted_linear_regression
 from phasemodels.synthetic import reference_model, sample_demonstrations
-
-torch.set_default_dtype(torch.float64)
 
 
 def regression_objective(inputs, targets, weights, coefficients, intercepts, scale_tril, precision, scale):
@@ -80,22 +79,10 @@ def test_softmax_newton_stays_finite_on_separable_data():
     assert fit.converged and torch.isfinite(fit.weights).all()
 
 
-def complete_data_objective(model, data, posterior):
-    """Q(theta) + log prior for the model's current parameters."""
-    potentials = model.potentials(data)
-    mask = potentials.mask
-    q = (posterior.gamma * potentials.log_likelihood.masked_fill(~mask[..., None], 0)).sum()
-    initial = posterior.gamma[:, 0]  # structural zeros (-inf) carry no weight
-    q = q + torch.where(initial > 0, initial * potentials.log_initial, torch.zeros_like(initial)).sum()
-    log_transition = potentials.log_transition.masked_fill(~mask[:, 1:, None, None], 0)
-    q = q + torch.where(posterior.xi > 0, posterior.xi * log_transition, torch.zeros_like(log_transition)).sum()
-    return q + model.log_prior()
-
-
 def test_model_m_step_maximises_the_expected_complete_data_objective():
     truth = reference_model(3)
     demos = sample_demonstrations(truth, 2, 300, seed=3)
-    model = pm.InputDrivenARHMM(3)
+    model = pm.InputDrivenARHMM(3, preset="paper")
     data = model.prepare(demos)
     model.initialize(data, torch.Generator().manual_seed(0))
     posterior = inference.forward_backward(model.potentials(data))
@@ -127,7 +114,7 @@ def test_potentials_after_an_m_step_are_those_of_the_new_parameters(compiled, mo
     # whatever changes the weights afterwards must make the E-step compute them again.
     monkeypatch.setattr(dispatch, "MIN_SAMPLES", 1 if compiled else 10**9)
     demos = sample_demonstrations(reference_model(3), 2, 300, seed=3)
-    model = pm.InputDrivenARHMM(3)
+    model = pm.InputDrivenARHMM(3, preset="paper")
     data = model.prepare(demos)
     model.initialize(data, torch.Generator().manual_seed(0))
     before = {name: value.clone() for name, value in model.state_dict().items()}

@@ -1,10 +1,11 @@
 """Exact message passing against brute-force enumeration of all K^T paths."""
 
-import itertools
+import functools
 
 import pytest
 import torch
 
+from helpers.enumeration import enumerate_paths, enumerated_filter
 from inference import HMMPotentials, forward_backward, forward_filter, log_partition, most_likely_path
 
 # Round-off only: float64 sums of at most 3^5 terms.
@@ -27,45 +28,30 @@ def random_potentials(num_states, lengths, seed, structural_zeros=False):
     return HMMPotentials(log_initial, log_transition, log_likelihood, mask)
 
 
-def enumerate_chain(potentials, n):
-    """Joint log probability of every path of chain n, by brute force."""
-    length = int(potentials.mask[n].sum())
-    num_states = potentials.log_likelihood.shape[-1]
-    paths, scores = [], []
-    for path in itertools.product(range(num_states), repeat=length):
-        score = potentials.log_initial[n, path[0]] + potentials.log_likelihood[n, 0, path[0]]
-        for t in range(1, length):
-            score = score + potentials.log_transition[n, t - 1, path[t - 1], path[t]]
-            score = score + potentials.log_likelihood[n, t, path[t]]
-        paths.append(path)
-        scores.append(score)
-    return torch.tensor(paths), torch.stack(scores)
+def path_score(potentials, n, path):
+    """Joint log probability of a path of chain n (of any length up to the chain's)."""
+    score = potentials.log_initial[n, path[0]] + potentials.log_likelihood[n, 0, path[0]]
+    for t in range(1, len(path)):
+        score = score + potentials.log_transition[n, t - 1, path[t - 1], path[t]]
+        score = score + potentials.log_likelihood[n, t, path[t]]
+    return float(score)
 
 
 def brute_force(potentials, n):
-    paths, scores = enumerate_chain(potentials, n)
-    log_z = torch.logsumexp(scores, 0)
-    weights = (scores - log_z).exp()
-    length, num_states = paths.shape[1], potentials.log_likelihood.shape[-1]
-    gamma = torch.zeros(length, num_states, dtype=torch.float64)
-    xi = torch.zeros(max(length - 1, 0), num_states, num_states, dtype=torch.float64)
-    filtered = torch.zeros(length, num_states, dtype=torch.float64)
-    for t in range(length):
-        gamma[t] = torch.zeros(num_states, dtype=torch.float64).index_add(0, paths[:, t], weights)
-        if t > 0:
-            xi[t - 1].index_put_((paths[:, t - 1], paths[:, t]), weights, accumulate=True)
-        # filtered: the chain truncated after step t
-        truncated = HMMPotentials(
-            potentials.log_initial[n : n + 1],
-            potentials.log_transition[n : n + 1, :t] if t > 0 else potentials.log_transition[n : n + 1, :0],
-            potentials.log_likelihood[n : n + 1, : t + 1],
-            torch.ones(1, t + 1, dtype=torch.bool),
-        )
-        sub_paths, sub_scores = enumerate_chain(truncated, 0)
-        sub_weights = (sub_scores - torch.logsumexp(sub_scores, 0)).exp()
-        filtered[t] = torch.zeros(num_states, dtype=torch.float64).index_add(0, sub_paths[:, t], sub_weights)
-    best = int(scores.argmax())
-    return log_z, gamma, xi, filtered, paths[best], scores[best]
+    """log Z, gamma, xi, the filter, the best path and its score of chain n, by enumeration."""
+    length = int(potentials.mask[n].sum())
+    num_states = potentials.log_likelihood.shape[-1]
+    score = functools.partial(path_score, potentials, n)
+    enumeration = enumerate_paths(score, num_states, length)
+    filtered = enumerated_filter(score, num_states, length, num_states)
+    return (
+        enumeration.log_z,
+        torch.as_tensor(enumeration.gamma(num_states)),
+        torch.as_tensor(enumeration.xi(num_states)),
+        torch.as_tensor(filtered),
+        torch.as_tensor(enumeration.best),
+        float(enumeration.scores.max()),
+    )
 
 
 CASES = [(2, [5, 3, 1, 4]), (3, [4, 5, 2]), (3, [1]), (2, [6])]

@@ -4,8 +4,7 @@ Semantics under test: every run of a phase lasts at least ``min_duration`` steps
 except the last run of a demonstration, which the end of the data may cut short.
 """
 
-import itertools
-import warnings
+import functools
 
 import numpy as np
 import pytest
@@ -14,22 +13,14 @@ from scipy.stats import multivariate_normal
 
 import inference
 import phasemodels as pm
+from helpers.enumeration import enumerate_paths, enumerated_filter
+from helpers.models import complete_data_objective, fitted_model
+from helpers.processes import run_cli
 from inference import duration
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
-from test_cli import phasemodels
-from test_m_steps import complete_data_objective
 
 OPTIONS = dict(wrench_observation=True, ordered=True)
-
-
-def fitted_model(num_phases, min_duration, seed=0):
-    demos = sample_demonstrations(reference_model(num_phases), 2, 200, seed=seed)
-    model = pm.InputDrivenARHMM(num_phases, min_duration=min_duration, **OPTIONS)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", inference.ConvergenceWarning)  # a few iterations give test parameters
-        inference.fit_em(model, demos, restarts=1, seed=seed, max_iter=5, tol=1.0)
-    return model, demos
 
 
 def step_terms(model, demo):
@@ -77,27 +68,19 @@ def reference_log_joint(terms, path, min_duration):
     return total
 
 
-def enumerate_paths(terms, num_phases, min_duration, length):
-    paths = list(itertools.product(range(num_phases), repeat=length))
-    scores = np.array([reference_log_joint(terms, p, min_duration) for p in paths])
-    return paths, scores
-
-
 @pytest.mark.parametrize("num_phases, min_duration", [(2, 2), (3, 3)])
 def test_phase_posteriors_paths_and_filter_match_enumeration(num_phases, min_duration):
-    model, demos = fitted_model(num_phases, min_duration)
+    model, demos = fitted_model(dict(OPTIONS, min_duration=min_duration), num_phases)
     change = int(np.flatnonzero(np.diff(demos[0].phase))[0])  # 8 samples around the first phase change
     window = slice(change - 3, change + 5)
     demo = pm.Demonstration(demos[0].time[window], demos[0].state[window], demos[0].wrench[window], name="short")
     terms = step_terms(model, demo)
     length = demo.num_samples - 1
-    paths, scores = enumerate_paths(terms, num_phases, min_duration, length)
-    log_z = np.logaddexp.reduce(scores)
-    weights = np.exp(scores - log_z)
-    gamma = np.zeros((length, num_phases))
+    score = functools.partial(reference_log_joint, terms, min_duration=min_duration)
+    enumeration = enumerate_paths(score, num_phases, length)
+    log_z, gamma = enumeration.log_z, enumeration.gamma(num_phases)
     counts = np.zeros((length - 1, num_phases, num_phases))  # uses of the transition rows
-    for path, weight in zip(paths, weights):
-        gamma[np.arange(length), path] += weight
+    for path, weight in zip(enumeration.paths, enumeration.weights):
         run = 1
         for t in range(1, length):
             if run >= min_duration:
@@ -109,14 +92,12 @@ def test_phase_posteriors_paths_and_filter_match_enumeration(num_phases, min_dur
     np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
     np.testing.assert_allclose(posterior.xi.numpy(), counts, atol=1e-9)
     assert counts[:, range(num_phases), range(num_phases)].sum() < length - 1.5  # the data does change phase
-    np.testing.assert_array_equal(inference.viterbi(model, demo).numpy(), paths[int(np.argmax(scores))])
+    np.testing.assert_array_equal(inference.viterbi(model, demo).numpy(), enumeration.best)
     # Filtering: the last step's marginal of the enumeration over every prefix.
     result = inference.filtered(model, demo)
+    expected = enumerated_filter(score, num_phases, length, num_phases)
     for t in range(length):
-        prefix_paths, prefix_scores = enumerate_paths(terms, num_phases, min_duration, t + 1)
-        prefix_weights = np.exp(prefix_scores - np.logaddexp.reduce(prefix_scores))
-        expected = np.bincount([p[-1] for p in prefix_paths], prefix_weights, minlength=num_phases)
-        np.testing.assert_allclose(result.filtered[t].numpy(), expected, atol=1e-9)
+        np.testing.assert_allclose(result.filtered[t].numpy(), expected[t], atol=1e-9)
     assert abs(float(result.log_likelihood) - log_z) < 1e-8 * abs(log_z)
     # The online filter gives the offline filter's numbers in phases.
     online = inference.PhaseFilter(model)
@@ -162,7 +143,7 @@ def runs(labels):
 
 def test_paths_and_samples_respect_the_minimum_duration():
     d = 15
-    model, demos = fitted_model(3, d)
+    model, demos = fitted_model(dict(OPTIONS, min_duration=d), 3)
     samples = model.sample([demo.wrench for demo in demos], demos[0].state[0], torch.Generator().manual_seed(1))
     checked = 0
     for data in (demos, samples):
@@ -178,7 +159,7 @@ def test_paths_and_samples_respect_the_minimum_duration():
 
 
 def test_m_step_is_the_optimum_of_the_expected_objective():
-    model, demos = fitted_model(3, 5)
+    model, demos = fitted_model(dict(OPTIONS, min_duration=5), 3)
     data = model.prepare(demos)
     posterior = inference.posterior(model, data)
     model.m_step(data, posterior)
@@ -222,7 +203,7 @@ def test_m_step_is_the_optimum_of_the_expected_objective():
 
 def test_em_never_decreases_and_reseeding_counts_phases():
     demos = sample_demonstrations(reference_model(3), 2, 200, seed=2)
-    model = pm.InputDrivenARHMM(3, min_duration=8, **OPTIONS)
+    model = pm.InputDrivenARHMM(3, min_duration=8, **OPTIONS, preset="paper")
     result = inference.fit_em(model, demos, restarts=1, seed=0, max_iter=15, tol=1e-3)
     history = np.array(result.history)
     assert result.posterior.gamma.shape[-1] == 3 and model.num_states == 3
@@ -233,11 +214,11 @@ def test_em_never_decreases_and_reseeding_counts_phases():
 
 def test_options_are_checked():
     with pytest.raises(ValueError, match="ordered"):
-        pm.InputDrivenARHMM(3, min_duration=2)
+        pm.InputDrivenARHMM(3, min_duration=2, preset="paper")
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="min_duration"):
-            pm.InputDrivenARHMM(3, ordered=True, min_duration=bad)
-    model, demos = fitted_model(2, 2)
+            pm.InputDrivenARHMM(3, ordered=True, min_duration=bad, preset="paper")
+    model, demos = fitted_model(dict(OPTIONS, min_duration=2), 2)
     with pytest.raises(NotImplementedError):
         model.pyro_model(demos)
     from robot.fast_filter import FastPhaseFilter
@@ -247,12 +228,12 @@ def test_options_are_checked():
 
 
 def test_model_file_round_trip(tmp_path):
-    model, demos = fitted_model(2, 4)
+    model, demos = fitted_model(dict(OPTIONS, min_duration=4), 2)
     loaded, header = load_model(save_model(model, tmp_path / "m.safetensors"))
     assert header.options["min_duration"] == 4 and loaded.min_duration == 4
     np.testing.assert_array_equal(inference.viterbi(loaded, demos).numpy(), inference.viterbi(model, demos).numpy())
     # Models without the constraint keep files older readers accept: no entry.
-    plain = pm.InputDrivenARHMM(2, **OPTIONS).build(model.state_names, model.wrench_names)
+    plain = pm.InputDrivenARHMM(2, **OPTIONS, preset="paper").build(model.state_names, model.wrench_names)
     plain.load_state_dict(model.state_dict())
     _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
     assert "min_duration" not in header.options
@@ -268,9 +249,9 @@ def test_fit_flag(tmp_path):
     common = (*paths, "--phases", 2, "--restarts", 1, "--max-iter", 5, "--no-primitives", "--out", out)
     for bad, fragment in (("0", "--min-duration"), ("3", "--ordered")):
         extra = () if bad == "3" else ("--ordered",)
-        result = phasemodels("fit", *common, *extra, "--min-duration", bad, cwd=tmp_path)
+        result = run_cli("fit", *common, *extra, "--min-duration", bad, cwd=tmp_path)
         assert result.returncode == 2 and fragment in result.stderr and not out.exists(), result.stderr
-    result = phasemodels("fit", *common, "--ordered", "--min-duration", 3, cwd=tmp_path)
+    result = run_cli("fit", *common, "--ordered", "--min-duration", 3, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     loaded, header = load_model(out)
     assert header.options["min_duration"] == 3 and header.options["ordered"] and loaded.min_duration == 3

@@ -26,7 +26,7 @@ from phasemodels.synthetic import reference_model, sample_demonstrations
 def fitted():
     """A small 2-phase model fitted to 2 x 300 samples, with its data and fit."""
     demos = sample_demonstrations(reference_model(2), 2, 300, seed=0)
-    model = InputDrivenARHMM(2)
+    model = InputDrivenARHMM(2, preset="paper")
     result = inference.fit_em(model, demos, restarts=1, seed=0)
     return model, demos, result
 
@@ -71,10 +71,11 @@ def test_round_trip_gives_identical_tensors_and_posteriors(fitted, tmp_path):
 def test_structural_options_round_trip(fitted, tmp_path):
     _, demos, _ = fitted
     options = {"wrench_observation": True, "ordered": True, "mirror": None}
-    model = InputDrivenARHMM(2, "force+state", l2=2.0, **options)
+    model = InputDrivenARHMM(2, "force+state", l2=2.0, **options, preset="paper")
     inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20)
     loaded, header = load_model(save_model(model, tmp_path / "options.safetensors"))
-    assert header.options == options and header.transition_features == "force+state"
+    assert loaded.config == model.config == header.config and header.transition_features == "force+state"
+    assert {name: header.options[name] for name in options} == options
     assert header.hyperparameters["l2"] == 2.0
     assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
 
@@ -122,7 +123,7 @@ def test_custom_features_need_the_callable_at_load(fitted, tmp_path):
     def vertical_force(state, wrench, goal):
         return wrench[..., 2:]
 
-    model = InputDrivenARHMM(2, vertical_force)
+    model = InputDrivenARHMM(2, vertical_force, preset="paper")
     inference.fit_em(model, demos, restarts=1, seed=0)
     path = save_model(model, tmp_path / "custom.safetensors")
     with pytest.raises(ModelFileError, match="custom transition features 'vertical_force'"):
@@ -216,5 +217,5 @@ def test_missing_file_and_unbuilt_model(tmp_path):
     with pytest.raises(ModelFileError, match="does not exist"):
         load_model(tmp_path / "absent.safetensors")
     with pytest.raises(ModelFileError, match="no parameters yet"):
-        save_model(InputDrivenARHMM(2), tmp_path / "m.safetensors")
+        save_model(InputDrivenARHMM(2, preset="paper"), tmp_path / "m.safetensors")
     assert not list(tmp_path.iterdir())

@@ -45,7 +45,7 @@ def original(tmp_path_factory):
     """A model with every kind of tensor fitted to one short demonstration (saved), and that demonstration's file."""
     directory = tmp_path_factory.mktemp("validation")
     demos = sample_demonstrations(reference_model(2), 1, 80, seed=0)
-    model = InputDrivenARHMM(2, **OPTIONS)
+    model = InputDrivenARHMM(2, **OPTIONS, preset="paper")
     with pytest.warns(inference.ConvergenceWarning):  # five iterations are enough for a model to corrupt
         inference.fit_em(model, demos, restarts=1, seed=0, max_iter=5)
     path = save_model(model, directory / "model.safetensors")
@@ -149,15 +149,15 @@ CASES = {
     "a flipped exponent's size": (_set("emissions.0.input_matrix", (0, 1, 3), 6.7e306), "'emissions.0.input_matrix' holds entry [0, 1, 3] = 6.7e+306, beyond"),
     "damaged tensor data": (_flip_data_bit, "tensor data do not match the file's checksum (the file is damaged)"),
     # hyperparameters and options
-    "l2 = -1": (_entry(("hyperparameters", "l2"), -1), "hyperparameter 'l2' is -1; it must be non-negative"),
-    "ridge = 0": (_entry(("hyperparameters", "ridge"), 0.0), "hyperparameter 'ridge' is 0.0; it must be positive"),
+    "l2 = -1": (_entry(("hyperparameters", "l2"), -1), "hyperparameter 'l2' is -1; it must be a finite non-negative number"),
+    "ridge = 0": (_entry(("hyperparameters", "ridge"), 0.0), "hyperparameter 'ridge' is 0.0; it must be a finite positive number"),
     "negative covariance_floor": (_entry(("hyperparameters", "covariance_floor"), -1e-6), "hyperparameter 'covariance_floor' is -1e-06"),
     "unknown hyperparameter": (_entry(("hyperparameters", "momentum"), 0.9), "hyperparameters ['momentum'] are not known"),
     "min_duration 10^9": (_entry(("options", "min_duration"), 10**9), "option 'min_duration' is 1000000000; it must be an integer from 1 to"),
     "min_duration 0": (_entry(("options", "min_duration"), 0), "option 'min_duration' is 0"),
     "dynamics_order 10^6": (_entry(("options", "dynamics_order"), 10**6), "option 'dynamics_order' is 1000000"),
     "dynamics_order the tensors do not have": (_entry(("options", "dynamics_order"), 3), "'emissions.0.lag_matrix' has shape [2, 3, 3], the header implies [2, 3, 6]"),
-    "wrench_dof 0": (_entry(("options", "wrench_dof"), 0), "option 'wrench_dof' is 0; it must be null or a finite positive number"),
+    "wrench_dof 0": (_entry(("options", "wrench_dof"), 0), "option 'wrench_dof' is 0; it must be a finite positive number or null"),
     "negative wrench_min_std": (_entry(("options", "wrench_min_std"), -0.2), "option 'wrench_min_std' is -0.2"),
     "unknown mirror axis": (_entry(("options", "mirror"), "w"), "option 'mirror' is 'w'"),
     "n_phases 10^9": (_entry(("n_phases",), 10**9), "n_phases is 1000000000; it must be from 1 to"),
@@ -229,7 +229,7 @@ def test_fitted_factors_lie_far_above_their_floor(original):
 
 def test_unfitted_and_hand_built_models_load(tmp_path):
     """Without a fit the covariance floors are zero: the absolute floor alone applies (and passes real scales)."""
-    for n, model in enumerate([reference_model(2), InputDrivenARHMM(3, **OPTIONS).build(("x", "y", "z"), ("fx", "fy", "fz"))]):
+    for n, model in enumerate([reference_model(2), InputDrivenARHMM(3, **OPTIONS, preset="paper").build(("x", "y", "z"), ("fx", "fy", "fz"))]):
         loaded, _ = load_model(save_model(model, tmp_path / f"{n}.safetensors"))
         for name, value in model.state_dict().items():
             assert torch.equal(loaded.state_dict()[name], value), name

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import pytest
 
+from helpers.processes import ROOT, child_environment
 from phasemodels.cli import main
 from phasemodels.io import save_demonstrations
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
-ROOT = Path(__file__).resolve().parents[1]
 # Linux capabilities that let root ignore permission bits (linux/capability.h), and
 # prctl's request to drop one from the bounding set, which exec then applies.
 CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH, PR_CAPBSET_DROP = 1, 2, 24
@@ -94,7 +94,7 @@ def test_output_is_refused_and_nothing_changes(workspace, case, capsys, monkeypa
 
 def _run(code: str, *arguments: str, cwd: Path, privileged: bool = True, **environment) -> subprocess.CompletedProcess:
     """``python -c code ARGUMENTS`` in a second process; without ``privileged`` root obeys permission bits."""
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT), **environment)
+    env = child_environment(**environment)
     drop = None if privileged or os.geteuid() != 0 else _drop_dac_capabilities
     return subprocess.run([sys.executable, "-c", code, *arguments], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=300, preexec_fn=drop)
@@ -170,7 +170,7 @@ def test_two_writers_of_one_model_path_one_succeeds(workspace, tmp_path):
 
     out = tmp_path / "model.safetensors"
     argv = [word for item in CONCURRENT_FIT for word in (_demos(workspace) if item == "DEMOS" else [item])]
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    env = child_environment()
     command = [sys.executable, "-m", "phasemodels.cli", *argv, "--out", str(out)]
     writers = [subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                for _ in range(2)]

@@ -26,7 +26,7 @@ HISTORY = dict(dynamics_order=3, mirror="x", sticking=True)
 )
 def test_filter_equals_the_offline_forward_pass(truth_and_demos, features, options):
     _, demos = truth_and_demos
-    model = pm.InputDrivenARHMM(3, features, **options)
+    model = pm.InputDrivenARHMM(3, features, **options, preset="paper")
     inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20, tol=1e-3)
     demo = demos[1]
     offline = inference.filtered(model, demo)

@@ -34,7 +34,7 @@ def fitted_model(lengths, seed=0, **options):
     """A model a few EM iterations into a fit of demonstrations of ``lengths`` samples (unequal: padding and masks)."""
     demos = sample_demonstrations(reference_model(3), len(lengths), max(lengths), seed)
     demos = [truncated(demo, length) for demo, length in zip(demos, lengths)]
-    model = InputDrivenARHMM(3, **options)
+    model = InputDrivenARHMM(3, **options, preset="paper")
     data = model.prepare(demos)
     model.initialize(data, torch.Generator().manual_seed(seed))
     return model, data
@@ -133,7 +133,7 @@ def test_default_priors_cover_every_site_and_can_be_replaced():
 def test_unbuilt_model_is_rejected():
     model, data = fitted_model([40])
     with pytest.raises(ValueError, match="no parameters yet"):
-        ARHMMPyroModel(InputDrivenARHMM(3), data)
+        ARHMMPyroModel(InputDrivenARHMM(3, preset="paper"), data)
 
 
 def test_exact_inference_never_imports_pyro():

@@ -15,7 +15,7 @@ import inference
 import phasemodels as pm
 import robot
 from robot.sim import CornerScene, ValleyScene, simulate_demonstrations
-from robot.simulated_batch import SimulatedBatch, run_batch
+from robot.sim.batch import SimulatedBatch, run_batch
 
 RUNS_PER_SIDE = 20
 PERTURBATION = 0.02  # m, uniform per axis
@@ -34,7 +34,7 @@ TASKS = {
 def fitted(task):
     scene, num_phases, options = TASKS[task]
     demos = simulate_demonstrations(task, 2, 0)
-    model = pm.InputDrivenARHMM(num_phases, **options)
+    model = pm.InputDrivenARHMM(num_phases, **options, preset="paper")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", inference.ConvergenceWarning)
         inference.fit_em(model, demos, restarts=2, seed=0)

@@ -1,4 +1,4 @@
-"""inference.runner: saved results are loaded on resume, the pool matches inline runs, Ray works."""
+"""experiments.runner: saved results are loaded on resume, the pool matches inline runs, Ray works."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from inference.runner import job_hash, run_jobs
+from experiments.runner import job_hash, run_jobs
 
 
 def noisy_square(x: int, log: str, stop_at: str = "") -> dict:

@@ -18,7 +18,7 @@ from robot.commands import EXIT_STATUS, add_reproduce_arguments, attach_primitiv
 from robot.fast_filter import FastPhaseFilter
 from robot.sequencer import PhaseDecider
 from robot.sim import ValleyScene, simulate_demonstrations
-from robot.simulated_batch import SimulatedBatch, run_batch
+from robot.sim.batch import SimulatedBatch, run_batch
 
 OPTIONS = dict(wrench_observation=True, mirror="x", ordered=True)
 
@@ -26,7 +26,7 @@ OPTIONS = dict(wrench_observation=True, mirror="x", ordered=True)
 @pytest.fixture(scope="module")
 def valley_model():
     demos = simulate_demonstrations("valley", 2, 0)
-    model = pm.InputDrivenARHMM(3, **OPTIONS)
+    model = pm.InputDrivenARHMM(3, **OPTIONS, preset="paper")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", inference.ConvergenceWarning)
         inference.fit_em(model, demos, restarts=1, seed=0, max_iter=40)
@@ -88,7 +88,7 @@ def test_bad_phase_order_raises():
 def test_fast_filter_equals_the_torch_filter(valley_model, options):
     demos, model, _ = valley_model
     if options != OPTIONS:
-        model = pm.InputDrivenARHMM(3, **options)
+        model = pm.InputDrivenARHMM(3, **options, preset="paper")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", inference.ConvergenceWarning)
             inference.fit_em(model, demos, restarts=1, seed=0, max_iter=10)
@@ -104,7 +104,7 @@ def test_fast_filter_equals_the_torch_filter(valley_model, options):
 
 
 def test_fast_filter_refuses_unknown_models():
-    model = pm.InputDrivenARHMM(2, transition_features=lambda state, wrench, goal: wrench[..., :1])
+    model = pm.InputDrivenARHMM(2, transition_features=lambda state, wrench, goal: wrench[..., :1], preset="paper")
     model.build(("x", "y", "z"), ("fx", "fy", "fz"))
     with pytest.raises(ValueError, match="features"):
         FastPhaseFilter(model)

@@ -1,6 +1,6 @@
 """The sticking sub-state: exact posteriors against enumeration, exact M-step, EM, files, flags."""
 
-import itertools
+import functools
 import warnings
 
 import numpy as np
@@ -10,11 +10,11 @@ from scipy.stats import multivariate_normal
 
 import inference
 import phasemodels as pm
+from helpers.enumeration import enumerate_paths, enumerated_filter
+from helpers.models import complete_data_objective, fitted_model
+from helpers.processes import run_cli
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
-from test_cli import phasemodels
-from test_components import fitted_model
-from test_m_steps import complete_data_objective
 
 OPTIONS = dict(wrench_observation=True, ordered=True, sticking=True)
 
@@ -60,6 +60,11 @@ def reference_terms(model, demo):
     return initial, transition, emission
 
 
+def phase_of(states):
+    """The phase of HMM states ``3 k + z``."""
+    return states // 3
+
+
 def path_score(terms, path):
     """log p(path, data) of a state path from :func:`reference_terms`."""
     initial, transition, emission = terms
@@ -81,34 +86,25 @@ def test_phase_posteriors_paths_and_filter_match_enumeration(sticking_model):
     demo = short_demo(demos, 6)
     steps = demo.num_samples - 1
     terms = reference_terms(model, demo)
-    paths = list(itertools.product(range(6), repeat=steps))
-    scores = np.array([path_score(terms, p) for p in paths])
-    assert np.isinf(scores).any()  # e.g. moving -> sticking within a phase, or backward phases
-    assert np.isfinite(scores).sum() > 100
-    log_z = np.logaddexp.reduce(scores)
-    weights = np.exp(scores - log_z)
-    gamma, xi = np.zeros((steps, 2)), np.zeros((steps - 1, 2, 2))
-    for path, weight in zip(paths, weights):
-        phases = np.array(path) // 3
-        gamma[np.arange(steps), phases] += weight
-        xi[np.arange(steps - 1), phases[:-1], phases[1:]] += weight
+    score = functools.partial(path_score, terms)
+    enumeration = enumerate_paths(score, 6, steps)
+    assert np.isinf(enumeration.scores).any()  # e.g. moving -> sticking within a phase, or backward phases
+    assert np.isfinite(enumeration.scores).sum() > 100
+    log_z = enumeration.log_z
+    gamma, xi = enumeration.gamma(2, phase_of), enumeration.xi(2, phase_of)
     posterior = inference.posterior(model, demo)
     # Float64 densities of order 10-100 nats: round-off far below these tolerances.
     assert abs(float(posterior.log_likelihood) - log_z) < 1e-8 * abs(log_z)
     np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
     np.testing.assert_allclose(posterior.xi.numpy(), xi, atol=1e-9)
-    best = np.array(paths[int(np.argmax(scores))]) // 3
+    best = phase_of(enumeration.best)
     np.testing.assert_array_equal(inference.viterbi(model, demo).numpy(), best)
     # The filter at step t is the enumeration of the paths up to step t.
     filtered = inference.filtered(model, demo).filtered.numpy()
+    marginals = enumerated_filter(score, 6, steps, 2, phase_of)
     online = inference.PhaseFilter(model)
     for t in range(steps):
-        prefix = list(itertools.product(range(6), repeat=t + 1))
-        prefix_scores = np.array([path_score(terms, p) for p in prefix])
-        marginal = np.zeros(2)
-        for path, weight in zip(prefix, np.exp(prefix_scores - np.logaddexp.reduce(prefix_scores))):
-            marginal[path[-1] // 3] += weight
-        np.testing.assert_allclose(filtered[t], marginal, atol=1e-9)
+        np.testing.assert_allclose(filtered[t], marginals[t], atol=1e-9)
         online.update(demo.state[t], demo.wrench[t])
         if t > 0:
             np.testing.assert_allclose(online.filtered.numpy(), filtered[t - 1], atol=1e-10)
@@ -117,7 +113,7 @@ def test_phase_posteriors_paths_and_filter_match_enumeration(sticking_model):
 def test_m_step_is_the_optimum_of_the_expected_objective():
     truth = reference_model(2)
     demos = sample_demonstrations(truth, 2, 300, seed=3)
-    model = pm.InputDrivenARHMM(2, **OPTIONS)
+    model = pm.InputDrivenARHMM(2, **OPTIONS, preset="paper")
     data = model.prepare(demos)
     model.initialize(data, torch.Generator().manual_seed(0))
     stick = model.sticking_state
@@ -153,7 +149,7 @@ def test_m_step_is_the_optimum_of_the_expected_objective():
 
 def test_em_never_decreases_and_every_state_is_used():
     demos = sample_demonstrations(reference_model(3), 2, 300, seed=5)
-    model = pm.InputDrivenARHMM(3, **OPTIONS)
+    model = pm.InputDrivenARHMM(3, **OPTIONS, preset="paper")
     with warnings.catch_warnings():
         warnings.simplefilter("error", inference.LikelihoodDecreaseWarning)
         result = inference.fit_em(model, demos, restarts=2, seed=0, max_iter=60)
@@ -190,23 +186,23 @@ def test_model_file_round_trip_and_flag(tmp_path, sticking_model):
     pm.save_demonstrations(demos, tmp_path / "demos")
     files = sorted(str(p) for p in (tmp_path / "demos").iterdir())
     out = tmp_path / "fitted.safetensors"
-    done = phasemodels("fit", *files, "--phases", "2", "--wrench-observation", "--ordered", "--sticking",
+    done = run_cli("fit", *files, "--phases", "2", "--wrench-observation", "--ordered", "--sticking",
                        "--restarts", "1", "--max-iter", "5", "--no-primitives", "--out", str(out), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert load_model(out)[1].options["sticking"] is True
-    selected = phasemodels("select", *files, "--max-phases", "2", "--restarts", "1", "--max-iter", "5",
+    selected = run_cli("select", *files, "--max-phases", "2", "--restarts", "1", "--max-iter", "5",
                            "--wrench-observation", "--ordered", "--sticking", cwd=tmp_path)
     assert selected.returncode == 0 and "chosen K" in selected.stdout, selected.stderr
-    refused = phasemodels("fit", *files, "--phases", "2", "--ordered", "--sticking", "--min-duration", "3",
+    refused = run_cli("fit", *files, "--phases", "2", "--ordered", "--sticking", "--min-duration", "3",
                           "--out", str(tmp_path / "no.safetensors"), cwd=tmp_path)
     assert refused.returncode == 2 and "--sticking" in refused.stderr and not (tmp_path / "no.safetensors").exists()
 
 
 def test_options_are_checked(sticking_model):
     with pytest.raises(ValueError, match="min_duration"):
-        pm.InputDrivenARHMM(2, ordered=True, sticking=True, min_duration=3)
+        pm.InputDrivenARHMM(2, ordered=True, sticking=True, min_duration=3, preset="paper")
     with pytest.raises(ValueError, match="sticking"):
-        pm.InputDrivenARHMM(2, sticking="yes")
+        pm.InputDrivenARHMM(2, sticking="yes", preset="paper")
     model, demos = sticking_model
     with pytest.raises(NotImplementedError, match="sticking"):
         model.pyro_model(demos)

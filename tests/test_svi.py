@@ -25,7 +25,7 @@ def pyro_factory(model):
 
 
 def em_fit(demos, num_phases=3, seed=0):
-    model = InputDrivenARHMM(num_phases)
+    model = InputDrivenARHMM(num_phases, preset="paper")
     fit = inference.fit_em(model, demos, restarts=1, seed=seed, method=SMOOTHER)
     return model, fit
 
@@ -44,7 +44,7 @@ def easy_fit():
 
 
 def model_at(state):
-    model = InputDrivenARHMM(3)
+    model = InputDrivenARHMM(3, preset="paper")
     model.build(("x", "y", "z"), ("fx", "fy", "fz"))
     model.load_state_dict({key: value.clone() for key, value in state.items()})
     return model

@@ -1,16 +1,15 @@
 """The wrench observation's smallest spread (``wrench_min_std``): exact M-step, exact posteriors; both wrench options recorded."""
 
-import itertools
-
 import numpy as np
 import pytest
 import torch
 
 import inference
 import phasemodels as pm
+from helpers.enumeration import enumerate_paths
+from helpers.models import fitted_model, reference_log_joint
 from phasemodels.cli import build_parser
 from phasemodels.modelfile import load_model, save_model
-from test_components import fitted_model, reference_log_joint
 
 # Binds for some phases and directions of the synthetic reference model's wrench (its
 # contact-coordinate variances range over about 0.01 .. 0.5), not for all.
@@ -53,12 +52,8 @@ def test_posteriors_match_enumeration_with_the_spread():
     model, demos = fitted_model(dict(OPTIONS, ordered=True, mirror="x"), num_phases=2)
     demo = pm.Demonstration(demos[0].time[:7], demos[0].state[:7], demos[0].wrench[:7], name="short")
     posterior = inference.posterior(model, demo)
-    paths = list(itertools.product(range(2), repeat=demo.num_samples - 1))
-    scores = np.array([reference_log_joint(model, demo, p) for p in paths])
-    log_z = np.logaddexp.reduce(scores)
-    gamma = np.zeros((demo.num_samples - 1, 2))
-    for path, weight in zip(paths, np.exp(scores - log_z)):
-        gamma[np.arange(len(path)), path] += weight
+    enumeration = enumerate_paths(lambda path: reference_log_joint(model, demo, path), 2, demo.num_samples - 1)
+    log_z, gamma = enumeration.log_z, enumeration.gamma(2)
     # Float64 densities of order 10-100 nats: round-off far below 1e-8.
     assert abs(float(posterior.log_likelihood) - log_z) < 1e-8 * abs(log_z)
     np.testing.assert_allclose(posterior.gamma.numpy(), gamma, atol=1e-9)
@@ -83,4 +78,4 @@ def test_fit_flag_and_its_check():
     with pytest.raises(SystemExit):
         parser.parse_args(["fit", "demo.csv", "--wrench-min-std", "-1", "--out", "m.safetensors"])
     with pytest.raises(ValueError, match="wrench_min_std"):
-        pm.InputDrivenARHMM(2, wrench_observation=True, wrench_min_std=-0.1)
+        pm.InputDrivenARHMM(2, wrench_observation=True, wrench_min_std=-0.1, preset="paper")

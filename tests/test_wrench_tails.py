@@ -13,12 +13,12 @@ import torch
 
 import inference
 import phasemodels as pm
+from helpers.models import fitted_model
+from helpers.processes import run_cli
 from phasemodels.demonstration import Demonstration
 from phasemodels.modelfile import load_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
 from phasemodels.wrench_observation import WrenchObservation
-from test_cli import phasemodels
-from test_components import fitted_model
 
 DOF = 4.0
 OPTIONS = dict(wrench_observation=True, wrench_dof=DOF)
@@ -74,7 +74,7 @@ def test_m_step_is_the_optimum_of_the_scale_mixture_objective_and_raises_the_mar
 
 def test_em_never_decreases_the_objective_with_the_t():
     demos = sample_demonstrations(reference_model(3), 2, 300, seed=4)
-    result = inference.fit_em(pm.InputDrivenARHMM(3, **OPTIONS, ordered=True), demos, restarts=1, seed=1, tol=1e-9)
+    result = inference.fit_em(pm.InputDrivenARHMM(3, **OPTIONS, ordered=True, preset="paper"), demos, restarts=1, seed=1, tol=1e-9)
     history = np.array(result.history)
     # Round-off of float64 sums over 600 steps of log densities of order 10: ~1e-9 relative.
     assert np.all(np.diff(history) >= -1e-9 * np.abs(history[1:]))
@@ -92,7 +92,7 @@ def test_an_impact_sample_leaves_the_t_phase_as_it_was():
     fits = {}
     for dof in (None, DOF):
         for name, values in (("clean", wrench), ("impact", impact)):
-            model = pm.InputDrivenARHMM(1, wrench_observation=True, wrench_dof=dof)
+            model = pm.InputDrivenARHMM(1, wrench_observation=True, wrench_dof=dof, preset="paper")
             demo = Demonstration(np.arange(200) * 0.01, state, values, name=name)
             inference.fit_em(model, [demo], restarts=1, seed=0, tol=1e-10, max_iter=200)
             fits[dof, name] = model.emissions[1], model.prepare([demo])
@@ -117,9 +117,9 @@ def test_an_impact_sample_leaves_the_t_phase_as_it_was():
 def test_bad_degrees_of_freedom_are_refused():
     for bad in (0, -1.0, float("inf"), True, "4"):
         with pytest.raises(ValueError, match="wrench_dof"):
-            pm.InputDrivenARHMM(2, wrench_observation=True, wrench_dof=bad)
+            pm.InputDrivenARHMM(2, wrench_observation=True, wrench_dof=bad, preset="paper")
     with pytest.raises(ValueError, match="wrench_observation"):
-        pm.InputDrivenARHMM(2, wrench_dof=DOF)
+        pm.InputDrivenARHMM(2, wrench_dof=DOF, preset="paper")
 
 
 def test_fit_flag(tmp_path):
@@ -129,9 +129,9 @@ def test_fit_flag(tmp_path):
     out = tmp_path / "model.safetensors"
     common = (*paths, "--phases", 2, "--restarts", 1, "--max-iter", 5, "--no-primitives", "--out", out)
     for extra, fragment in ((("--wrench-observation", "--wrench-dof", "0"), "--wrench-dof"), (("--wrench-dof", "4"), "--wrench-observation")):
-        result = phasemodels("fit", *common, *extra, cwd=tmp_path)
+        result = run_cli("fit", *common, *extra, cwd=tmp_path)
         assert result.returncode == 2 and fragment in result.stderr and not out.exists(), result.stderr
-    result = phasemodels("fit", *common, "--wrench-observation", "--wrench-dof", 4, cwd=tmp_path)
+    result = run_cli("fit", *common, "--wrench-observation", "--wrench-dof", 4, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     loaded, header = load_model(out)
     assert header.options["wrench_dof"] == 4 and loaded.wrench_dof == 4

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from phasemodels.exceptions import MalformedDatagram
+
 MEASUREMENT_ID = 0x2006
 COMMAND_ID = 0x1005
 MEASUREMENT_SIZE = 916
@@ -23,10 +25,6 @@ COMMAND_SIZE = 376
 SEQUENCE_MODULUS = 65536
 JOINTS = 7
 KRL_SIZE = 16
-
-
-class MalformedDatagram(ValueError):
-    """A received datagram that must not be acted on (wrong size, id, length field, non-finite value)."""
 
 
 class FriState(enum.IntEnum):

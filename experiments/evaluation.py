@@ -15,49 +15,15 @@ import inference
 from phasemodels import InputDrivenARHMM
 from phasemodels.evaluation import evaluate_segmentation
 from phasemodels.selection import select_phases
+from robot.sim import simulate_demonstrations
+from robot.sim.scenes import make_scene
 
-from .sim import simulate_demonstrations
-from .sim.scenes import make_scene
-
-IDENTIFIABLE = {
-    "wrench_observation": True,
-    "wrench_min_std": 0.2,
-    "wrench_dof": 4.0,
-    "ordered": True,
-    "sticking": True,
-    "dynamics_order": 2,
-    "ridge": 1.0,
-}
-"""Model options that make the phases of the simulated tasks identifiable (``mirror`` added per task).
-
-``wrench_min_std`` 0.2: the simulated demonstrator's pressing force varies by about
-20 % between demonstrations (its stiffness and press-depth spreads), which two
-training demonstrations do not show within a phase. ``wrench_dof`` 4: every
-simulated contact starts with an impact, one sample with two to four times the
-force of the contact that follows; under a Gaussian that sample takes a phase's
-sticking class for itself, the stick that follows is left to the sliding class,
-and BIC pays for an extra phase that puts it back. ``sticking``: the simulated
-hand pulls the tool along minimum-jerk segments that start and end at rest, so
-each contact phase begins with a stick (:mod:`phasemodels.sticking`).
-``dynamics_order`` 2: the hand is a spring-damper, so the tool carries its velocity
-from step to step; first-order dynamics split a slide with a bell-shaped velocity
-into an accelerating and a decelerating phase. ``ridge`` 1: a unit-information prior
-on the dynamics' coefficients (each standardised regressor's prior is worth one
-observation, the prior BIC's approximation of the evidence assumes). With the
-default 0.01, two demonstrations leave the position-dependent terms free along the
-directions they do not span, and the fitted dynamics extrapolate to unseen start
-positions thousands of nats per step off.
-"""
+__all__ = ["bic_choice", "evaluate_task", "task_phases"]
 
 
 def task_phases(task: str) -> int:
     """Number of ground-truth phases of a simulated task."""
     return make_scene(task).num_phases
-
-
-def identifiable_options(task: str) -> dict[str, Any]:
-    """The identifiable model's options for ``task``; the valley is mirror-symmetric about x."""
-    return dict(IDENTIFIABLE, mirror="x") if task == "valley" else dict(IDENTIFIABLE)
 
 
 def evaluate_task(

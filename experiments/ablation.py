@@ -15,8 +15,8 @@ and scores it on the test demonstrations against the simulator's ground truth:
   demonstrations, run by the online sequencer); NaN when not asked for.
 
 ``model="paper"`` is the paper's model; ``model="identifiable"`` has the options
-of :func:`robot.evaluation.identifiable_options`, which make the phases
-identifiable; ``model="no-wrench-term"`` is that model without its wrench
+of the contact preset (with :func:`robot.sim.model_options.task_options`), which make
+the phases identifiable; ``model="no-wrench-term"`` is that model without its wrench
 observation term. Only there does the comparison test what the paper claims: with
 the wrench term, what the tool feels tells the phase whatever drives the
 transitions, and under the paper's model the phases are not identifiable; without
@@ -24,7 +24,7 @@ it, the wrench reaches the phase only through the transitions (and the dynamics'
 input), on a model whose phases are otherwise identifiable.
 
 :func:`run_ablation` runs the sweep over tasks, feature sets, models and seeds
-with :func:`inference.runner.run_jobs` (resumable, parallel), :func:`summarise`
+with :func:`experiments.runner.run_jobs` (resumable, parallel), :func:`summarise`
 gives mean and std per feature set, :func:`margins` the paired margins of force
 over state with a signed-rank test, and :func:`plot_ablation` draws it.
 ``phasemodels ablate`` is :func:`run_ablate`.
@@ -52,11 +52,11 @@ from matplotlib.figure import Figure
 from scipy.stats import wilcoxon
 
 import inference
-from inference.runner import run_jobs
 from phasemodels import InputDrivenARHMM
 from phasemodels.evaluation import evaluate_segmentation
+from robot.sim.model_options import task_options
 
-from .evaluation import identifiable_options
+from .runner import run_jobs
 
 __all__ = [
     "FEATURES",
@@ -159,10 +159,10 @@ def model_options(task: str, model: str) -> dict:
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     if model == "paper":
-        return {}
-    options = identifiable_options(task)
-    if model == "no-wrench-term":
-        options = {name: value for name, value in options.items() if not name.startswith("wrench_")}
+        return {"preset": "paper"}
+    options = task_options(task)  # the contact preset and what the task tells
+    if model == "no-wrench-term":  # which also resets wrench_min_std and wrench_dof
+        options["wrench_observation"] = False
     return options
 
 
@@ -180,7 +180,7 @@ def _reproduction_success(model, train, scene, seed: int, runs: int) -> float:
     if runs == 0:
         return math.nan
     from robot import Sequencer, learn_primitives
-    from robot.simulated_batch import SimulatedBatch, run_batch
+    from robot.sim.batch import SimulatedBatch, run_batch
 
     primitives = learn_primitives(model, train)
     rng = np.random.default_rng([seed, 2])
@@ -207,7 +207,7 @@ def run_ablation(
 
     ``seeds`` is a count (seeds ``0 .. n-1``) or the seeds themselves. Results are
     saved per job in ``results_dir`` (a rerun resumes; see
-    :func:`inference.runner.run_jobs`). ``job_options`` go to every job
+    :func:`experiments.runner.run_jobs`). ``job_options`` go to every job
     (``num_test``, ``reproduction_runs``, ``restarts``, ``speed``).
     """
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
