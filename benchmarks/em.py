@@ -73,7 +73,7 @@ def main() -> None:
     demos = sample_demonstrations(reference_model(3), args.demos, args.steps + 1, seed=0)
     report["sampling_seconds"] = round(time.perf_counter() - start, 2)
     for k in args.phases:
-        model = pm.InputDrivenARHMM(k)
+        model = pm.InputDrivenARHMM(k, preset="paper")
         data = model.prepare(demos)
 
         def initialize():
@@ -108,7 +108,7 @@ def main() -> None:
     long = pm.Demonstration(np.concatenate([d.time[:-1] + 200.0 * i for i, d in enumerate(demos)] + [[200.0 * len(demos)]]),
                             np.concatenate([d.state[:-1] for d in demos] + [demos[-1].state[-1:]]),
                             np.concatenate([d.wrench[:-1] for d in demos] + [demos[-1].wrench[-1:]]), name="long")
-    model = pm.InputDrivenARHMM(3)
+    model = pm.InputDrivenARHMM(3, preset="paper")
     inference.fit_em(model, demos[:2], restarts=1, seed=0, progress=False)
     potentials = model.potentials(model.prepare(long))
     for method in ("kernel", "scan"):
@@ -121,7 +121,7 @@ def main() -> None:
         runs = []
         for seed in range(5):
             sampled = sample_demonstrations(reference_model(3), args.demos, args.steps + 1, seed=100 + seed)
-            model = pm.InputDrivenARHMM(3)
+            model = pm.InputDrivenARHMM(3, preset="paper")
             inference.fit_em(model, sampled, seed=seed, progress=False)
             paths = inference.viterbi(model, sampled)
             truth = np.concatenate([d.phase[:-1] for d in sampled])

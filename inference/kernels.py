@@ -15,7 +15,7 @@ maxima before exponentiating them, so nothing overflows. A chain whose normalise
 underflows (every path less likely than 1e-308 relative to the step's best
 entries), or whose transitions hold entries below e^-700 relative to the step's
 largest (structural zeros among them), is marked, and the caller recomputes it in
-log space (see ``inference.messages._kernel_forward_backward``).
+log space with :func:`log_forward_backward` (see ``inference.messages._kernel_forward_backward``).
 """
 
 from __future__ import annotations
@@ -212,6 +212,113 @@ def scaled_forward_backward(log_initial, log_transition, log_likelihood, lengths
         for t in range(length):
             log_total += log_positive(norms[t])
         log_norm[n] = log_total
+
+
+_SMALLEST_NORMAL_LOG = -708.0  # exp of anything below is subnormal (or zero)
+
+
+@numba.njit(cache=_CACHE, inline="always")
+def _exp_flushed(x):
+    """:func:`exp_nonpositive`, but 0 where ``exp(x)`` is below the smallest normal number.
+
+    Where structural zeros (-inf) abound, subnormal intermediates, which cost the CPU
+    a hundred cycles each, would dominate; the values dropped are below 1e-307 of sums
+    that are at least 1.
+    """
+    value = exp_nonpositive(x if x > _SMALLEST_NORMAL_LOG else _SMALLEST_NORMAL_LOG)
+    return value if x > _SMALLEST_NORMAL_LOG else 0.0
+
+
+@numba.njit(cache=_CACHE, inline="always", error_model="numpy")
+def _exp_rows(terms, rows, columns, shift, total):
+    """Exponentials of a flat ``rows x columns`` buffer ``terms``, each shifted by its row's largest
+    entry: ``terms`` is overwritten by them, ``shift[r]`` receives the row's largest (0 for an all
+    -inf row) and ``total[r]`` their sum, so that ``log sum exp`` of row r is ``shift[r] + log(total[r])``.
+    The exponentials run in one flat loop so that they vectorise."""
+    for r in range(rows):
+        largest = -np.inf
+        for c in range(columns):
+            value = terms[r * columns + c]
+            largest = value if value > largest else largest
+        shift[r] = largest if largest > -np.inf else 0.0
+    for r in range(rows):
+        for c in range(columns):
+            terms[r * columns + c] -= shift[r]
+    for e in range(rows * columns):
+        terms[e] = _exp_flushed(terms[e])
+    for r in range(rows):
+        value = 0.0
+        for c in range(columns):
+            value += terms[r * columns + c]
+        total[r] = value
+
+
+@numba.njit(cache=_CACHE, inline="always", error_model="numpy")
+def _log_of_shifted(shift, total):
+    """``shift + log(total)``, -inf where ``total`` is 0 (a sum of nothing but structural zeros)."""
+    return shift + log_positive(total) if total > 0.0 else -np.inf
+
+
+@numba.njit(parallel=True, cache=_CACHE, error_model="numpy")
+def log_forward_backward(log_initial, log_transition, log_likelihood, lengths, chains, gamma, xi, log_norm):
+    """The forward-backward recursion in log space for the chains ``chains``, written into
+    ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding) and ``log_norm (N,)``.
+
+    What :func:`scaled_forward_backward` leaves to log space: every sum over states
+    shifts its terms by their largest, so no state is dropped however unlikely it
+    becomes (with structural zeros, a dropped state could never be refilled), and
+    the result equals the pairwise reduction of ``inference.messages.log_partition``
+    and its gradient up to round-off. The backward pass takes xi from the
+    exponentials of its own sums (``xi_ij = gamma_i e_ij / sum_j e_ij``), so a step
+    costs about 2 K^2 exponentials. A chain with no possible path gets ``log_norm``
+    -inf and NaN posteriors.
+    """
+    num_states = log_likelihood.shape[2]
+    for c in numba.prange(chains.shape[0]):
+        n = chains[c]
+        length = lengths[n]
+        gamma[n, length:] = 0.0
+        xi[n, max(length - 1, 0):] = 0.0
+        alpha = np.empty((length, num_states))
+        terms = np.empty(num_states * num_states)
+        beta = np.zeros(num_states)
+        after = np.empty(num_states)
+        shift = np.empty(num_states)
+        total = np.empty(num_states)
+        for j in range(num_states):
+            alpha[0, j] = log_initial[n, j] + log_likelihood[n, 0, j]
+        for t in range(1, length):
+            for j in range(num_states):  # row j of terms: what flows into state j
+                for i in range(num_states):
+                    terms[j * num_states + i] = alpha[t - 1, i] + log_transition[n, t - 1, i, j]
+            _exp_rows(terms, num_states, num_states, shift, total)
+            for j in range(num_states):
+                alpha[t, j] = _log_of_shifted(shift[j], total[j]) + log_likelihood[n, t, j]
+        for j in range(num_states):
+            terms[j] = alpha[length - 1, j]
+        _exp_rows(terms, 1, num_states, shift, total)
+        log_total = _log_of_shifted(shift[0], total[0])
+        log_norm[n] = log_total
+        if not np.isfinite(log_total):
+            gamma[n, :length] = np.nan
+            xi[n, : max(length - 1, 0)] = np.nan
+            continue
+        for j in range(num_states):
+            gamma[n, length - 1, j] = _exp_flushed(alpha[length - 1, j] - log_total)
+        for t in range(length - 1, 0, -1):
+            for j in range(num_states):
+                after[j] = log_likelihood[n, t, j] + beta[j]
+            for i in range(num_states):  # row i of terms: where state i goes
+                for j in range(num_states):
+                    terms[i * num_states + j] = log_transition[n, t - 1, i, j] + after[j]
+            _exp_rows(terms, num_states, num_states, shift, total)
+            for i in range(num_states):
+                beta[i] = _log_of_shifted(shift[i], total[i])
+                weight = _exp_flushed(alpha[t - 1, i] + beta[i] - log_total)
+                gamma[n, t - 1, i] = weight
+                weight = weight / total[i] if total[i] > 0.0 else 0.0
+                for j in range(num_states):
+                    xi[n, t - 1, i, j] = weight * terms[i * num_states + j]
 
 
 # exp(x) = 2^k exp(r) with x = k ln 2 + r, |r| <= ln 2 / 2; ln 2 is split so that k * _LN2_HIGH is exact.

@@ -3,7 +3,9 @@
 Everything takes :class:`~inference.potentials.HMMPotentials` and knows nothing
 about the model that produced them. Two smoothers give the same answer:
 
-* ``"kernel"``: a compiled scaled forward-backward (CPU, float64), the fast path;
+* ``"kernel"``: a compiled scaled forward-backward (CPU, float64), the fast path,
+  with a compiled log-space recursion for the chains it cannot keep exact
+  (structural zeros, underflow);
 * ``"scan"``: the log partition function by a pairwise (associative) reduction
   over time, with the posteriors obtained as its gradient with respect to the
   log potentials; it runs on any torch device and in any float dtype.
@@ -167,27 +169,24 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
     log_initial, log_transition, log_likelihood, mask = (p.detach().contiguous() for p in potentials[:4])
     if log_likelihood.device.type != "cpu" or log_likelihood.dtype != torch.float64:
         raise ValueError("the kernel smoother needs float64 tensors on the CPU; use method='scan'")
-    from .kernels import scaled_forward_backward, use_torch_threads
+    from .kernels import log_forward_backward, scaled_forward_backward, use_torch_threads
 
     # Probability space drops a state whose relative probability underflows. That is
     # harmless while every transition has probability above e^-700 relative to its
     # step's largest, since the state is then refilled from the dominant one at a
-    # cost no larger than that; with structural zeros (ordered phases) it is not, so
-    # the kernel marks such chains, and any whose normaliser underflows, for log space.
-    gamma = torch.empty_like(log_likelihood)  # the kernel writes every entry
+    # cost no larger than that; with structural zeros (ordered phases, sticking
+    # sub-states) it is not, so the kernel marks such chains, and any whose
+    # normaliser underflows, and the log-space kernel computes them instead.
+    gamma = torch.empty_like(log_likelihood)  # the kernels write every entry
     xi = torch.empty_like(log_transition)
     total = torch.empty_like(log_initial[:, 0])
+    lengths = mask.sum(-1).numpy()
+    arrays = (log_initial.numpy(), log_transition.numpy(), log_likelihood.numpy(), lengths)
     use_torch_threads()
-    scaled_forward_backward(
-        log_initial.numpy(), log_transition.numpy(), log_likelihood.numpy(), mask.sum(-1).numpy(),
-        gamma.numpy(), xi.numpy(), total.numpy(),
-    )
+    scaled_forward_backward(*arrays, gamma.numpy(), xi.numpy(), total.numpy())
     exact = torch.isnan(total)
     if exact.any():
-        index = exact.nonzero().squeeze(-1)
-        subset = HMMPotentials(log_initial[index], log_transition[index], log_likelihood[index], mask[index])
-        rescue = _scan_forward_backward(subset)
-        gamma[index], xi[index], total[index] = rescue.gamma, rescue.xi, rescue.log_likelihood
+        log_forward_backward(*arrays, exact.nonzero().squeeze(-1).numpy(), gamma.numpy(), xi.numpy(), total.numpy())
     return Posterior(total, gamma, xi, mask)
 
 

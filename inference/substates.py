@@ -10,6 +10,7 @@ attribute (default 1); its states then need no minimum duration.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 from .duration import collapse, model_min_duration
@@ -31,8 +32,21 @@ def phase_posterior(posterior: Posterior, states_per_phase: int) -> Posterior:
     if states_per_phase == 1:
         return posterior
     s = states_per_phase
-    xi = posterior.xi.unflatten(-1, (-1, s)).sum(-1).unflatten(-2, (-1, s)).sum(-2)
-    return Posterior(posterior.log_likelihood, collapse(posterior.gamma, s), xi, posterior.mask)
+    return Posterior(posterior.log_likelihood, collapse(posterior.gamma, s), _collapse_pairs(posterior.xi, s), posterior.mask)
+
+
+def _collapse_pairs(xi: Tensor, states_per_phase: int) -> Tensor:
+    """``(..., K S, K S)`` state pair probabilities to ``(..., K, K)`` phase pairs: the sums of S x S blocks.
+
+    The sum over the second step's sub-states is a product with a 0/1 membership matrix,
+    which, unlike torch's strided sums over two inner dimensions, runs at memory speed;
+    the sum over the first step's is then over a tensor S times smaller.
+    """
+    num_states = xi.shape[-1]
+    num_phases = num_states // states_per_phase
+    member = torch.eye(num_phases, dtype=xi.dtype, device=xi.device).repeat_interleave(states_per_phase, 0)
+    rows = xi.reshape(-1, num_states) @ member
+    return rows.view(*xi.shape[:-2], num_phases, states_per_phase, num_phases).sum(-2)
 
 
 def phase_filtered(result: Filtered, states_per_phase: int) -> Filtered:

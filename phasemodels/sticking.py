@@ -113,9 +113,11 @@ class StickingSubstate(nn.Module):
 
     def rest_log_likelihood(self, data) -> Tensor:
         """``(N, T)`` log N(s_{t+1} - s_t; 0, Sigma_rest)."""
-        whitened = torch.linalg.solve_triangular(self.scale_tril, data.increment[..., None], upper=False)[..., 0]
+        increments = data.increment.reshape(-1, self.state_dim)
+        # One solve with every step as a right-hand side (a batch of one solve per step costs far more).
+        whitened = torch.linalg.solve_triangular(self.scale_tril, increments.T, upper=False)
         constant = -self.scale_tril.diagonal().log().sum() - 0.5 * self.state_dim * math.log(2 * math.pi)
-        return constant - 0.5 * whitened.square().sum(-1)
+        return constant - 0.5 * whitened.square().sum(0).reshape(data.increment.shape[:-1])
 
     def joint_log_likelihood(self, moving: Tensor, data) -> Tensor:
         """``(N, T, 3K)`` state log densities of the dynamics: the phases' ``moving (N, T, K)``,
@@ -144,8 +146,10 @@ class StickingSubstate(nn.Module):
         k = log_transition.shape[-1]
         eye = torch.eye(k, dtype=torch.bool, device=log_transition.device)
         substates = torch.where(eye[:, None, :, None], self.log_stay[None, :, None, :], self.log_entry_all)  # (K, 3, K, 3)
-        joint = log_transition[..., :, None, :, None] + substates
-        return joint.reshape(*log_transition.shape[:-2], SUBSTATES * k, SUBSTATES * k)
+        # Each phase pair's entry repeated over its 3 x 3 block, then the blocks' pattern added:
+        # broadcasts over contiguous dimensions, several times faster than one over six.
+        blocks = log_transition.repeat_interleave(SUBSTATES, -1).repeat_interleave(SUBSTATES, -2)
+        return blocks + substates.reshape(SUBSTATES * k, SUBSTATES * k)
 
     def joint_allowed(self, allowed: Tensor) -> Tensor:
         """``(3K, 3K)`` bool: the possible state transitions, from the phases' ``allowed (K, K)``."""
@@ -166,8 +170,9 @@ class StickingSubstate(nn.Module):
         values, vectors = torch.linalg.eigh(0.5 * (whitened + whitened.T))
         covariance = self.bound_tril @ ((vectors * values.clamp_max(1.0)) @ vectors.T) @ self.bound_tril.T
         self.scale_tril = torch.linalg.cholesky(0.5 * (covariance + covariance.T))
-        stays = torch.einsum("ntiaib->ab", xi)  # (3, 3) sub-state moves within phases
-        pairs = xi.sum((0, 1, 3))  # (K, K, 3): phase i to phase j, entering sub-state b
+        moves = xi.flatten(0, 1).sum(0)  # (K, 3, K, 3), a contiguous sum (strided ones are slow)
+        stays = moves.diagonal(dim1=0, dim2=2).sum(-1)  # (3, 3) sub-state moves within phases
+        pairs = moves.sum(1)  # (K, K, 3): phase i to phase j, entering sub-state b
         entries = gamma[:, 0].sum((0, 1)) + pairs.sum((0, 1)) - torch.einsum("iib->b", pairs)
         self.log_sticking_next = _log_map_probabilities(stays[STICKING, [MOVING, STICKING]])
         self.log_moving_next = _log_map_probabilities(stays[MOVING, [MOVING, RESTING]])

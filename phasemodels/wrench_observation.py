@@ -144,8 +144,11 @@ class WrenchObservation(nn.Module):
 
     def squared_distances(self, coordinates: Tensor) -> Tensor:
         """``(..., K)`` squared whitened distances ``|L_k^-1 (c - mu_k)|^2`` of contact coordinates ``(..., w)``."""
-        residual = (coordinates[..., None, :] - self.mean)[..., None]  # (..., K, w, 1)
-        return torch.linalg.solve_triangular(self.scale_tril, residual, upper=False)[..., 0].square().sum(-1)
+        # One solve per class with every step as a right-hand side: a batch of one solve per
+        # step and class costs far more.
+        residual = coordinates.reshape(-1, 1, self.wrench_dim) - self.mean  # (n, K, w)
+        whitened = torch.linalg.solve_triangular(self.scale_tril, residual.permute(1, 2, 0), upper=False)  # (K, w, n)
+        return whitened.square().sum(-2).T.reshape(*coordinates.shape[:-1], self.num_phases)
 
     def scale_weights(self, coordinates: Tensor) -> Tensor:
         """``(n, K)`` E[u | c, class k] = (nu + w) / (nu + delta^2) of contact coordinates ``(n, w)``
