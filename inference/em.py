@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import copy
+import math
 import sys
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -51,6 +52,30 @@ class EMModel(Protocol):
     def load_state_dict(self, state: dict) -> Any: ...
 
 
+# An EMModel may also have the warm-start hook ``initialize_from(smaller, batch) -> Any``:
+# set its parameters from ``smaller``, the same kind of model fitted with one phase fewer,
+# on ``batch`` (what its ``prepare`` returned), e.g. by splitting one of ``smaller``'s
+# phases in two (:mod:`phasemodels.splitting`). :func:`inference.select_phases` starts one
+# run of EM of every K from the fit of K - 1 through it (see ``warm_starts`` of :func:`fit_em`).
+
+# Restarts that fall behind (``fit_em``'s ``drop_after`` and ``drop_margin``). After
+# DROP_AFTER iterations, a restart whose objective trails the best finished restart's by
+# more than DROP_MARGIN nats per step, even after adding twice the gain that geometric
+# convergence at its current rate still promises, is stopped. EM converges linearly:
+# with the last two gains g1 > g2 the remaining gain is about g2 r / (1 - r), r = g2 / g1.
+# Measured on a simulated corner demonstration (1 kHz, 3,000 samples; both presets,
+# K = 2 .. 6, seeds 0 .. 5, every restart run to convergence): after 5 iterations a
+# restart still gained up to 0.13 nats per step (contact) before converging, and the
+# paper preset's best restart trailed another's final objective by up to 0.15 there
+# (close races: all six restarts end within 0.02). Replaying the rule on those
+# histories, in every order of the six restarts, DROP_MARGIN 0.25 after 5 iterations
+# never stopped a restart that would have ended within 0.001 nats per step of the
+# best, while 0.1 after 3 iterations did (600 of the 7,200 orders); the restarts it
+# stops end 0.28 .. 0.38 nats per step below the best (contact's local optima).
+DROP_AFTER = 5
+DROP_MARGIN = 0.25
+
+
 @dataclass
 class EMResult:
     """Outcome of :func:`fit_em`; the model holds the best restart's parameters.
@@ -66,6 +91,10 @@ class EMResult:
         reseeded: ``(restart, iteration, phase)`` for every phase re-seeded after losing its weight.
         posterior: smoothed phase posterior of the data at the result.
         num_steps: number of observed steps (what per-step figures divide by).
+        num_warm_starts: the first ``num_warm_starts`` restarts started from ``warm_starts``
+            (then ``restart - num_warm_starts`` is a seeded restart's offset from ``seed``).
+        dropped: restarts stopped early because they fell behind (``restart_objectives``
+            holds their objective when stopped).
     """
 
     log_likelihood: float
@@ -78,6 +107,8 @@ class EMResult:
     reseeded: list[tuple[int, int, int]] = field(default_factory=list)
     posterior: Posterior | None = None
     num_steps: int = 0
+    num_warm_starts: int = 0
+    dropped: list[int] = field(default_factory=list)
 
     @property
     def objective(self) -> float:
@@ -95,6 +126,9 @@ def fit_em(
     min_phase_weight: float = 3.0,
     method: str = "auto",
     progress: bool | None = None,
+    warm_starts: Sequence[Callable[[Any], Any]] = (),
+    drop_after: int = DROP_AFTER,
+    drop_margin: float | None = DROP_MARGIN,
 ) -> EMResult:
     """Fit ``model`` to ``data`` by EM from ``restarts`` initialisations; keep the best.
 
@@ -111,22 +145,43 @@ def fit_em(
             EM would re-seed it forever and never converge).
         method: smoother, see :func:`inference.forward_backward`.
         progress: show a progress bar; ``None`` shows one only on a terminal.
+        warm_starts: extra initialisations run before the seeded ones: each is called
+            with the prepared batch and sets the model's parameters (e.g. a fit with one
+            phase fewer, split: ``lambda batch: model.initialize_from(smaller, batch)``).
+            With warm starts, ``restarts`` may be 0.
+        drop_after, drop_margin: a restart that, ``drop_after`` or more iterations in,
+            trails the best finished restart by more than ``drop_margin`` nats per step
+            plus twice its extrapolated remaining gain is stopped (``DROP_MARGIN`` above
+            says why that margin); ``None`` runs every restart to the end. The first
+            restart always runs to the end, so one restart gives the same fit either way.
     """
-    if restarts < 1:
+    num_warm = len(warm_starts)
+    if restarts < (0 if num_warm else 1):
         raise ValueError(f"restarts must be at least 1, got {restarts}")
+    if drop_margin is not None and not drop_margin >= 0:
+        raise ValueError(f"drop_margin must be non-negative or None, got {drop_margin!r}")
     batch = model.prepare(data)
     show = sys.stderr.isatty() if progress is None else progress
     best: tuple[float, dict, dict] | None = None
     restart_objectives: list[float] = []
     reseeded: list[tuple[int, int, int]] = []
-    bar = tqdm(total=restarts * max_iter, disable=not show, desc="EM", unit="it", leave=False)
+    dropped: list[int] = []
+    total = num_warm + restarts
+    bar = tqdm(total=total * max_iter, disable=not show, desc="EM", unit="it", leave=False)
     try:
-        for restart in range(restarts):
-            generator = torch.Generator().manual_seed(seed + restart)
-            model.initialize(batch, generator)
+        for restart in range(total):
+            if restart < num_warm:
+                warm_starts[restart](batch)
+            else:
+                generator = torch.Generator().manual_seed(seed + restart - num_warm)
+                model.initialize(batch, generator)
+            reference = None if best is None or drop_margin is None else (best[0], drop_after, drop_margin)
             history, converged, events = _run_em(
-                model, batch, max_iter, tol, min_phase_weight, method, bar, restart
+                model, batch, max_iter, tol, min_phase_weight, method, bar, restart, reference
             )
+            if converged is None:
+                dropped.append(restart)
+                converged = False
             reseeded.extend((restart, it, k) for it, k in events)
             restart_objectives.append(history[-1])
             if best is None or history[-1] > best[0]:
@@ -158,11 +213,17 @@ def fit_em(
         reseeded=reseeded,
         posterior=posterior,
         num_steps=int(posterior.mask.sum()),
+        num_warm_starts=num_warm,
+        dropped=dropped,
     )
 
 
-def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart):
-    """One EM run from the model's current parameters; returns (history, converged, reseed events)."""
+def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart, reference=None):
+    """One EM run from the model's current parameters; returns (history, converged, reseed events).
+
+    ``reference``: ``(best objective, drop_after, drop_margin)`` of the restarts before;
+    a run that falls behind it (:data:`DROP_MARGIN`) stops with converged ``None``.
+    """
     history: list[float] = []
     events: list[tuple[int, int]] = []
     reseeded_last = False
@@ -189,6 +250,9 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart)
             return history, True, events
         if iteration == max_iter:
             break
+        if reference is not None and iteration >= reference[1] and not reseeded_last:
+            if _falls_behind(history, reference[0], reference[2] * num_steps):
+                return history, None, events
         posterior, dead = reseed_dead_phases(
             posterior, potentials, min_phase_weight, states_per_phase, frozenset(k for _, k in events)
         )
@@ -197,6 +261,20 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart)
         model.m_step(batch, posterior)
         bar.update(1)
     return history, False, events
+
+
+def _falls_behind(history: list[float], best: float, margin: float) -> bool:
+    """Whether a run at ``history`` stays more than ``margin`` below ``best`` even with twice
+    the gain that its geometric convergence still promises (DROP_MARGIN's comment)."""
+    if len(history) < 3:
+        return False
+    last, before = history[-1] - history[-2], history[-2] - history[-3]
+    if last <= 0 or before <= 0 or last >= before:
+        remaining = 0.0 if last <= 0 else math.inf  # not (yet) converging geometrically: no bound
+    else:
+        rate = last / before
+        remaining = last * rate / (1.0 - rate)
+    return history[-1] + 2.0 * remaining + margin < best
 
 
 def reseed_dead_phases(

@@ -7,10 +7,15 @@ data and scores that part, which needs no parameter count at all.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import multiprocessing
+import os
+import time
 import warnings
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import pandas as pd
 
@@ -21,6 +26,41 @@ from .warnings import ConvergenceWarning
 CRITERIA = ("bic", "aic", "heldout")
 HELDOUT_COLUMN = "heldout_log_likelihood_per_step"
 DEFAULT_SPLIT_FRACTION = 0.7  # of a single item's steps used for fitting when splitting in time
+
+
+class PhaseFit(NamedTuple):
+    """One K of :func:`select_phases`, as it finishes (what ``on_fit`` receives).
+
+    Attributes:
+        K: the number of phases.
+        log_likelihood: the best restart's maximised log-likelihood.
+        bic, aic: the criteria from it (lower is better).
+        num_parameters: the free-parameter count they used.
+        seconds: wall time of this K's fits (with held-out folds, when scored).
+        converged: whether the best restart (and every fold) converged.
+        warm_started: whether the best restart started from the fit of K - 1.
+        heldout: held-out log-likelihood per step, when scored (else None).
+    """
+
+    K: int
+    log_likelihood: float
+    bic: float
+    aic: float
+    num_parameters: int
+    seconds: float
+    converged: bool
+    warm_started: bool
+    heldout: float | None = None
+
+
+def describe_phase_fit(fit: PhaseFit) -> str:
+    """One line for a progress report: ``K = 3: log-likelihood 66994.2, BIC -132459, 4.1 s``."""
+    heldout = "" if fit.heldout is None else f", held-out {fit.heldout:.6g} per step"
+    notes = [note for note, on in (("from K - 1", fit.warm_started), ("not converged", not fit.converged)) if on]
+    return (
+        f"K = {fit.K}: log-likelihood {fit.log_likelihood:.6g}, BIC {fit.bic:.6g}{heldout}, {fit.seconds:.1f} s"
+        + (f" ({', '.join(notes)})" if notes else "")
+    )
 
 
 @dataclass
@@ -67,6 +107,9 @@ def select_phases(
     progress: bool | None = None,
     split: Callable[[Any, float], tuple[Any, Any]] | None = None,
     split_fraction: float = DEFAULT_SPLIT_FRACTION,
+    warm_start: bool | str = False,
+    n_jobs: int = 1,
+    on_fit: Callable[[PhaseFit], Any] | None = None,
     **fit_options: Any,
 ) -> SelectionResult:
     """Fit ``make_model(K)`` for K = ``min_phases`` .. ``max_phases`` and choose K.
@@ -93,6 +136,36 @@ def select_phases(
         split: how to split one item in time (only for a single item, ``"heldout"``).
         split_fraction: share of a single item's steps used for fitting.
 
+    Every K is fitted from ``restarts`` seeded initialisations (``seed``, ``seed + 1``,
+    ...). With ``warm_start`` and a model that has ``initialize_from`` (the
+    :class:`inference.EMModel` hook), every K but the first also starts one run, before
+    them, from the fit of K - 1 with a phase split: an extra restart, so the table's
+    log-likelihood (the best restart's maximised one) is never below what the seeded
+    restarts alone reach (but for restarts dropped early), and about at least that of
+    K - 1 (exactly, less the prior's change, for models without sub-states), which
+    seeded restarts alone often miss. ``warm_start="replace"`` lets it take the last
+    seeded restart's place instead (of two or more): faster, and on the tests' data it
+    chose the same K, but one over-fitted K lost 10 nats (tests/test_warm_starts.py).
+    Warm starts are off by default: they find better optima of the larger K, which
+    changes what BIC chooses (on the simulated valley from two demonstrations, 4 phases
+    instead of the 3 a person names, with the contact preset), and they saved about
+    10 % of a contact selection's time.
+    Restarts that fall behind the best stop early (``drop_after`` and ``drop_margin`` of
+    :func:`inference.fit_em`).
+
+    Args (more):
+        warm_start: ``True`` (an extra run of every K but the first from the fit of
+            K - 1), ``"replace"`` (that run in place of the last seeded restart) or
+            ``False`` (the default).
+        n_jobs: processes fitting the seeded restarts of the K values in parallel (1:
+            all in this process; -1: one per CPU). With more than one, ``make_model``
+            and the data must be picklable; the warm start of K then runs here once the
+            fits of K - 1 and K are back (it is compared with the seeded restarts
+            afterwards instead of being the reference they are stopped against, so
+            the fits can differ slightly from ``n_jobs=1``'s).
+        on_fit: called with a :class:`PhaseFit` as each K finishes, in order of K
+            (e.g. ``lambda fit: print(describe_phase_fit(fit), file=sys.stderr)``).
+
     Fits that do not converge are recorded in the table's ``converged`` column
     and reported in one :class:`inference.ConvergenceWarning` at the end.
     """
@@ -107,31 +180,66 @@ def select_phases(
         raise ValueError("no data given to select the number of phases on")
     if not 0.0 < split_fraction < 1.0:
         raise ValueError(f"split_fraction must lie strictly between 0 and 1, got {split_fraction}")
+    if warm_start not in (True, False, "replace"):
+        raise ValueError(f"warm_start must be True, False or 'replace', not {warm_start!r}")
+    jobs = _num_jobs(n_jobs)
     options = dict(restarts=restarts, seed=seed, progress=progress, **fit_options)
     rows, models, fits, unconverged = [], {}, {}, []
-    for k in range(int(min_phases), int(max_phases) + 1):
-        model = make_model(k)
-        fit, converged = _fit(model, data, options)
-        models[k], fits[k] = model, fit
-        num_parameters = int(model.num_free_parameters(count))
-        row = {
-            "K": k,
-            "log_likelihood": fit.log_likelihood,
-            "num_parameters": num_parameters,
-            "bic": -2.0 * fit.log_likelihood + num_parameters * math.log(fit.num_steps),
-            "aic": -2.0 * fit.log_likelihood + 2.0 * num_parameters,
-        }
-        if heldout is not None:
-            row[HELDOUT_COLUMN] = _score(model, list(heldout))
-        elif criterion == "heldout":
-            row[HELDOUT_COLUMN], folds_converged = _cross_validate(
-                k, data, make_model, options, split or getattr(model, "split_in_time", None), split_fraction
-            )
-            converged = converged and folds_converged
-        row["converged"] = converged
-        if not converged:
-            unconverged.append(k)
-        rows.append(row)
+    phases = range(int(min_phases), int(max_phases) + 1)
+    # Spawned, not forked: a fork of a process whose torch and numba thread pools have run
+    # can deadlock in the child (a lock held by a thread that the child does not have).
+    pool = ProcessPoolExecutor(min(jobs, len(phases)), mp_context=multiprocessing.get_context("spawn")) if jobs > 1 else None
+    try:
+        pending = {}
+        if pool is not None:
+            hook = warm_start and hasattr(make_model(phases[0]), "initialize_from")
+            for k in phases:
+                seeded = _seeded(restarts, [hook] * (hook and k > phases[0]), warm_start)
+                pending[k] = pool.submit(_fit_new, make_model, k, data, dict(options, restarts=seeded))
+        previous: EMModel | None = None
+        fold_models: list | None = None
+        for k in phases:
+            start = time.perf_counter()
+            if pool is None:
+                model = make_model(k)
+                warm = _warm_starts(model, previous) if warm_start else []
+                fit, converged = _fit(model, data, dict(options, warm_starts=warm, restarts=_seeded(restarts, warm, warm_start)))
+            else:
+                model, fit = _better_of(pending.pop(k), make_model(k), previous if warm_start else None, data, options)
+                converged = fit.converged
+            models[k], fits[k] = model, fit
+            previous = model
+            num_parameters = int(model.num_free_parameters(count))
+            row = {
+                "K": k,
+                "log_likelihood": fit.log_likelihood,
+                "num_parameters": num_parameters,
+                "bic": -2.0 * fit.log_likelihood + num_parameters * math.log(fit.num_steps),
+                "aic": -2.0 * fit.log_likelihood + 2.0 * num_parameters,
+            }
+            if heldout is not None:
+                row[HELDOUT_COLUMN] = _score(model, list(heldout))
+            elif criterion == "heldout":
+                row[HELDOUT_COLUMN], folds_converged, fold_models = _cross_validate(
+                    k, data, make_model, options, split or getattr(model, "split_in_time", None), split_fraction,
+                    fold_models if warm_start else None,
+                )
+                converged = converged and folds_converged
+            row["converged"] = converged
+            if not converged:
+                unconverged.append(k)
+            rows.append(row)
+            if on_fit is not None:
+                on_fit(
+                    PhaseFit(
+                        k, float(row["log_likelihood"]), float(row["bic"]), float(row["aic"]), num_parameters,
+                        time.perf_counter() - start, bool(converged), fit.best_restart < fit.num_warm_starts,
+                        row.get(HELDOUT_COLUMN),
+                    )
+                )
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     table = pd.DataFrame(rows)
     column = HELDOUT_COLUMN if criterion == "heldout" else criterion
     values = table[column]
@@ -144,6 +252,55 @@ def select_phases(
             stacklevel=2,
         )
     return SelectionResult(table, best, criterion, models, fits)
+
+
+def _num_jobs(n_jobs: int) -> int:
+    if isinstance(n_jobs, bool) or int(n_jobs) != n_jobs or n_jobs == 0 or n_jobs < -1:
+        raise ValueError(f"n_jobs must be a positive integer or -1 (one per CPU), got {n_jobs!r}")
+    return (os.cpu_count() or 1) if n_jobs == -1 else int(n_jobs)
+
+
+def _seeded(restarts: int, warm: list, mode: bool | str) -> int:
+    """Seeded restarts beside ``warm``: all of them, or with ``"replace"`` all but the last (of two or more)."""
+    return restarts - 1 if warm and mode == "replace" and restarts >= 2 else restarts
+
+
+def _warm_starts(model: EMModel, smaller: EMModel | None) -> list[Callable[[Any], Any]]:
+    """The warm start of ``model`` from ``smaller`` (fitted, one phase fewer), when the model has the hook."""
+    if smaller is None or not hasattr(model, "initialize_from"):
+        return []
+    return [lambda batch: model.initialize_from(smaller, batch)]
+
+
+def _fit_new(make_model: Callable[[int], EMModel], k: int, data: list, options: dict) -> tuple[EMModel, EMResult]:
+    """A worker's job: ``make_model(k)`` fitted from the seeded restarts only."""
+    model = make_model(k)
+    fit, _ = _fit(model, data, options)
+    return model, fit
+
+
+def _better_of(
+    seeded: Future, model: EMModel, smaller: EMModel | None, data: list, options: dict
+) -> tuple[EMModel, EMResult]:
+    """The worker's fit of K, or the warm start of ``model`` from ``smaller`` run here, whichever is better.
+
+    The result lists the warm start as restart 0, then the seeded restarts.
+    """
+    warm = _warm_starts(model, smaller)
+    if warm:
+        warm_fit, _ = _fit(model, data, dict(options, restarts=0, warm_starts=warm))
+    seeded_model, seeded_fit = seeded.result()
+    if not warm:
+        return seeded_model, seeded_fit
+    objectives = warm_fit.restart_objectives + seeded_fit.restart_objectives
+    dropped = [1 + r for r in seeded_fit.dropped]
+    reseeded = warm_fit.reseeded + [(1 + r, it, p) for r, it, p in seeded_fit.reseeded]
+    if warm_fit.objective >= seeded_fit.objective:
+        return model, dataclasses.replace(warm_fit, restart_objectives=objectives, dropped=dropped, reseeded=reseeded)
+    return seeded_model, dataclasses.replace(
+        seeded_fit, best_restart=1 + seeded_fit.best_restart, restart_objectives=objectives, dropped=dropped,
+        reseeded=reseeded, num_warm_starts=1,
+    )
 
 
 def _fit(model: EMModel, data: list, options: dict) -> tuple[EMResult, bool]:
@@ -167,8 +324,10 @@ def _cross_validate(
     options: dict,
     split: Callable[[Any, float], tuple[Any, Any]] | None,
     fraction: float,
-) -> tuple[float, bool]:
-    """Held-out log-likelihood per step of K phases, and whether every fold's fit converged."""
+    previous: list | None = None,
+) -> tuple[float, bool, list]:
+    """Held-out log-likelihood per step of K phases, whether every fold's fit converged, and the
+    folds' models (``previous``: those of K - 1, to warm-start from; None for no warm starts)."""
     if len(data) >= 2:
         folds = [([item for j, item in enumerate(data) if j != i], [data[i]]) for i in range(len(data))]
     else:
@@ -179,12 +338,14 @@ def _cross_validate(
             )
         first, rest = split(data[0], fraction)
         folds = [([first], [rest])]
-    total, steps, converged = 0.0, 0, True
-    for train, test in folds:
+    total, steps, converged, models = 0.0, 0, True, []
+    for index, (train, test) in enumerate(folds):
         model = make_model(k)
-        _, fold_converged = _fit(model, train, options)
+        warm = _warm_starts(model, previous[index]) if previous else []
+        _, fold_converged = _fit(model, train, dict(options, warm_starts=warm))
         converged = converged and fold_converged
+        models.append(model)
         result = posterior(model, test)
         total += float(result.log_likelihood.sum())
         steps += int(result.mask.sum())
-    return total / steps, converged
+    return total / steps, converged, models

@@ -243,6 +243,7 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=_positive, default=300, help="EM iterations per restart (default 300)")
     parser.add_argument("--method", choices=("em", "svi"), default="em")
+    _add_jobs(parser)
     _model_option_arguments(parser)
     parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
     parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
@@ -341,7 +342,8 @@ def run_fit(args: argparse.Namespace) -> int:
         if args.phases == "auto":
             max_phases = _check_phase_count(args.max_phases, "--max-phases", bound)
             selection = select_phases(
-                demos, max_phases, "bic", restarts=args.restarts, seed=args.seed, fit_options=fit_options, preset=config,
+                demos, max_phases, "bic", restarts=args.restarts, seed=args.seed, fit_options=fit_options,
+                n_jobs=args.jobs, on_fit=_report_phase_fit, preset=config,
             )
             print(selection.table.to_string(index=False))
             print(f"chosen K = {selection.best} (by bic)")
@@ -360,6 +362,18 @@ def run_fit(args: argparse.Namespace) -> int:
     save_model(model, out, summary, extras=extras, overwrite=args.force)
     print(f"fitted {n_phases} phases: log-likelihood {summary['log_likelihood']:.6g}; saved {out}")
     return 0
+
+
+def _report_phase_fit(fit) -> None:
+    """One line on standard error as each K of a selection finishes."""
+    from inference.selection import describe_phase_fit
+
+    print(describe_phase_fit(fit), file=sys.stderr, flush=True)
+
+
+def _add_jobs(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="processes fitting each K's restarts in parallel (-1: one per CPU; default 1)")
 
 
 def _svi_fitter() -> Callable | None:
@@ -391,6 +405,7 @@ def _select_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-iter", type=_positive, default=300)
     parser.add_argument("--plot", metavar="FILE", help="write the criterion against K (png, pdf, svg, ...)")
     parser.add_argument("--force", action="store_true", help="replace an existing --plot")
+    _add_jobs(parser)
     _model_option_arguments(parser)
     _add_bag_topics(parser)
 
@@ -421,6 +436,8 @@ def run_select(args: argparse.Namespace) -> int:
             args.count,
             min_phases=min_phases,
             fit_options={"max_iter": args.max_iter},
+            n_jobs=args.jobs,
+            on_fit=_report_phase_fit,
             preset=config,
         )
     print(result.table.to_string(index=False))

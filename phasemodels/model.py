@@ -5,7 +5,7 @@ from __future__ import annotations
 import operator
 from dataclasses import dataclass, field
 from functools import cached_property, reduce
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -13,9 +13,10 @@ from torch import Tensor, nn
 
 import inference
 from inference import HMMPotentials, Posterior
-from inference.duration import check_min_duration
+from inference.substates import phase_posterior
 
 from .batch import DemoBatch, pad_rows
+from .config import OPTIONS, PRESETS, ModelConfig, resolve_config
 from .demonstration import Demonstration
 from .dynamics import LinearGaussianDynamics
 from .features import FeatureFunction, TransitionFeatures, resolve_features
@@ -30,7 +31,7 @@ from .sticking import (
 )
 from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import LogTransitionCache, SoftmaxTransitions
-from .wrench_observation import WrenchObservation, check_dof, contact_coordinates
+from .wrench_observation import WrenchObservation, contact_coordinates
 
 
 @dataclass(frozen=True)
@@ -89,15 +90,21 @@ class InputDrivenARHMM(nn.Module):
 
         p(\\rho_t = j | \\rho_{t-1} = i, z_t) = \\mathrm{softmax}_j(W_{ij} \\cdot \\phi(z_t))
 
-    The defaults are the paper's model. Options that make phases identifiable (each
-    a component with its own exact M-step) go beyond it: ``wrench_observation``
+    Every option is a field of :class:`~phasemodels.config.ModelConfig`; ``preset`` (default
+    ``"contact"``) gives them all and keyword ``options`` override single ones:
+    ``InputDrivenARHMM(3)`` is the contact model, ``InputDrivenARHMM(3, preset="paper")``
+    the seed paper's model exactly, ``InputDrivenARHMM(3, mirror="x")`` the contact model
+    mirrored about x. The model's options are read-only attributes of the same names
+    (``model.sticking``), and ``model.config`` is the whole configuration.
+
+    Beyond the paper (each a component with its own exact M-step): ``wrench_observation``
     adds ``w_t | rho_t = k ~ N(mu_k, Lambda_k)`` (a Student t with ``wrench_dof``),
-    ``mirror`` makes the dynamics of the two sides of a symmetric chamfer one
-    phase, ``ordered`` makes the phases run left to right, ``min_duration`` makes
-    each of them last a minimum number of steps (:mod:`inference.duration`),
-    ``sticking`` lets every phase begin with the tool sticking and end with it at
-    rest (:mod:`phasemodels.sticking`), ``dynamics_order`` 2 lets each step depend
-    on the one before (:mod:`phasemodels.dynamics`).
+    ``mirror`` makes the dynamics of the two sides of a symmetric chamfer one phase,
+    ``ordered`` makes the phases run left to right, ``min_duration`` makes each of them
+    last a minimum number of steps (:mod:`inference.duration`), ``sticking`` lets every
+    phase begin with the tool sticking and end with it at rest
+    (:mod:`phasemodels.sticking`), ``dynamics_order`` 2 lets each step depend on the one
+    before (:mod:`phasemodels.dynamics`). :data:`phasemodels.config.OPTIONS` describes each.
 
     Dimensions are taken from the first data the model sees. Fit with
     :func:`inference.fit_em` (or :meth:`fit`); query with :func:`inference.posterior`,
@@ -105,82 +112,34 @@ class InputDrivenARHMM(nn.Module):
 
     Args:
         n_phases: number of phases K.
-        transition_features: ``"force"`` (default), ``"state"``, ``"force+state"``,
-            ``"none"`` or a callable ``phi(state, wrench, goal)``.
-        l2: precision of the L2 prior on standardised transition weights.
-        ridge: ridge on the standardised dynamics regressors (pseudo-observations).
-        covariance_floor: inverse-Wishart floor, relative to the increments' variance.
-        wrench_observation: add the phase-dependent Gaussian over the wrench.
-        wrench_min_std: smallest standard deviation of that Gaussian along any direction
-            of the contact coordinates (0: none); 0.2 allows the about 20 % variation of
-            the pressing force between demonstrations (:mod:`phasemodels.wrench_observation`).
-        wrench_dof: degrees of freedom of a Student t in place of that Gaussian (None: the
-            Gaussian); heavy tails leave a contact onset's impact sample out of the phase's
-            spread. 4 is the usual robust choice.
-        mirror: ``"x"``, ``"y"`` or ``"z"``: reflect each step onto one side of the plane
-            through the goal normal to that axis (:mod:`phasemodels.symmetry`).
-        ordered: transitions only go forward in the phase order.
-        min_duration: with ``ordered``, every phase lasts at least this many steps, except
-            the last phase of a demonstration, which its end may cut short. The
-            transition row of a phase applies once it has lasted that long; posteriors,
-            paths and samples stay in phases.
-        sticking: every phase may begin with the tool sticking (at rest, with a wrench
-            class of its own) and end with it resting (at rest, with the moving wrench);
-            one rest covariance for all phases. Posteriors, paths and samples stay in phases.
-        dynamics_order: p, the samples each step of the dynamics depends on: 1 (the
-            paper's s_{t+1} | s_t) or more (also the p - 1 increments before, an AR(p) model).
-        init: k-means features for the first M-step: ``"motion"`` (state increments and
-            wrench, standardised), ``"contact"`` (contact coordinates of the wrench, see
-            :mod:`phasemodels.wrench_observation`), or ``"auto"`` (contact when the
-            model has a wrench observation term, else motion).
+        transition_features: ``"force"``, ``"state"``, ``"force+state"``, ``"none"`` or a
+            callable ``phi(state, wrench, goal)``; default the preset's (``"force"``).
+        preset: a name of :data:`phasemodels.config.PRESETS` or a
+            :class:`~phasemodels.config.ModelConfig`.
         dtype: float64 by default.
+        **options: fields of :class:`~phasemodels.config.ModelConfig` that override the
+            preset's (turning ``wrench_observation`` or ``ordered`` off also resets the
+            options that need it).
     """
 
     def __init__(
         self,
         n_phases: int,
-        transition_features: str | FeatureFunction | TransitionFeatures = "force",
+        transition_features: str | FeatureFunction | TransitionFeatures | None = None,
         *,
-        l2: float = 1.0,
-        ridge: float = 1e-2,
-        covariance_floor: float = 1e-6,
-        wrench_observation: bool = False,
-        wrench_min_std: float = 0.0,
-        wrench_dof: float | None = None,
-        mirror: str | None = None,
-        ordered: bool = False,
-        min_duration: int = 1,
-        sticking: bool = False,
-        dynamics_order: int = 1,
-        init: str = "auto",
+        preset: str | ModelConfig | None = None,
         dtype: torch.dtype = torch.float64,
+        **options: Any,
     ):
         super().__init__()
-        if int(n_phases) != n_phases or n_phases < 1:
+        if isinstance(n_phases, bool) or int(n_phases) != n_phases or n_phases < 1:
             raise ValueError(f"n_phases must be a positive integer, got {n_phases!r}")
+        if transition_features is not None:
+            options["transition_features"] = transition_features
+        self.config = resolve_config(preset, **options)
         self.n_phases = int(n_phases)
-        self.features = resolve_features(transition_features)
-        self.l2, self.ridge, self.covariance_floor, self.dtype = l2, ridge, covariance_floor, dtype
-        if init not in ("auto", "motion", "contact"):
-            raise ValueError(f"init must be 'auto', 'motion' or 'contact', not {init!r}")
-        if not wrench_min_std >= 0:
-            raise ValueError(f"wrench_min_std must be non-negative, got {wrench_min_std!r}")
-        self.wrench_observation, self.mirror, self.ordered, self.init = wrench_observation, mirror, ordered, init
-        self.wrench_min_std = float(wrench_min_std)
-        if wrench_dof is not None and not wrench_observation:
-            raise ValueError("wrench_dof needs wrench_observation=True")
-        self.wrench_dof = check_dof(wrench_dof)
-        self.min_duration = check_min_duration(min_duration)
-        if self.min_duration > 1 and not ordered:
-            raise ValueError(f"min_duration={min_duration} needs ordered=True (phases that run left to right)")
-        if not isinstance(sticking, bool):
-            raise ValueError(f"sticking must be True or False, got {sticking!r}")
-        if sticking and self.min_duration > 1:
-            raise ValueError("sticking and min_duration > 1 cannot be combined")
-        self.sticking = sticking
-        if isinstance(dynamics_order, bool) or int(dynamics_order) != dynamics_order or dynamics_order < 1:
-            raise ValueError(f"dynamics_order must be a positive integer, got {dynamics_order!r}")
-        self.dynamics_order = int(dynamics_order)
+        self.features = resolve_features(self.config.transition_features)
+        self.dtype = dtype
         self.sticking_state: StickingSubstate | None = None
         self.state_names: tuple[str, ...] | None = None
         self.wrench_names: tuple[str, ...] | None = None
@@ -376,7 +335,8 @@ class InputDrivenARHMM(nn.Module):
             k, s = self.n_phases, SUBSTATES
             joint_gamma, joint_xi = gamma.unflatten(-1, (k, s)), xi.unflatten(-1, (k, s)).unflatten(-3, (k, s))
             self.sticking_state.m_step(data, joint_gamma, joint_xi)
-            gamma, xi, moving = joint_gamma.sum(-1), joint_xi.sum((-1, -3)), joint_gamma[..., MOVING]
+            phases = phase_posterior(posterior, s)
+            gamma, xi, moving = phases.gamma, phases.xi, joint_gamma[..., MOVING]
         self.dynamics.m_step(data, moving)
         weights = self.sticking_state.class_weights(posterior.gamma) if self.sticking else gamma
         for component in self.emissions[1:]:
@@ -444,14 +404,11 @@ class InputDrivenARHMM(nn.Module):
 
     def pyro_model(self, data, bayesian: bool = False, priors=None):
         """The Pyro model of this model on ``data``, phases marginalised exactly (:mod:`phasemodels.pyro_model`)."""
-        from .pyro_model import ARHMMPyroModel
+        from .pyro_model import ARHMMPyroModel, unsupported_options
 
-        if self.min_duration > 1:
-            raise NotImplementedError("the Pyro model has no minimum phase duration; fit with min_duration=1")
-        if self.sticking:
-            raise NotImplementedError("the Pyro model has no sticking sub-states; fit with sticking=False")
-        if self.dynamics_order > 1:
-            raise NotImplementedError("the Pyro model has first-order dynamics only; fit with dynamics_order=1")
+        refused = unsupported_options(self.config)
+        if refused:
+            raise NotImplementedError(f"the Pyro model (SVI, NUTS): {refused}")
         return ARHMMPyroModel(self, self.prepare(data), bayesian=bayesian, priors=priors)
 
     def load_pyro_params(self, state: dict) -> None:
@@ -553,15 +510,33 @@ class InputDrivenARHMM(nn.Module):
         return demos
 
     def extra_repr(self) -> str:
-        duration = f", min_duration={self.min_duration}" if self.min_duration > 1 else ""
-        sticking = ", sticking=True" if self.sticking else ""
-        order = f", dynamics_order={self.dynamics_order}" if self.dynamics_order > 1 else ""
-        dof = f", wrench_dof={self.wrench_dof:g}" if self.wrench_dof is not None else ""
-        return f"n_phases={self.n_phases}, transition_features={self.features.name!r}{duration}{sticking}{order}{dof}"
+        preset = self.config.preset_name()
+        if preset is not None:
+            return f"n_phases={self.n_phases}, preset={preset!r}"
+        closest = min(PRESETS, key=lambda name: len(self.config.differences(PRESETS[name])))
+        changes = ", ".join(f"{name}={value!r}" for name, value in self.config.differences(PRESETS[closest]).items())
+        return f"n_phases={self.n_phases}, preset={closest!r}, {changes}"
 
     def _require_built(self) -> None:
         if not self.is_built:
             raise RuntimeError("the model has no parameters yet: fit it, load it, or call build() first")
+
+    # -- warm start from K - 1 phases (inference.EMModel's optional hook; phasemodels.splitting) --
+
+    def initialize_from(self, smaller: "InputDrivenARHMM", data: PreparedData, phase: int | None = None) -> int:
+        """Start from fitted ``smaller`` (one phase fewer) with a phase split in two; returns that phase."""
+        from .splitting import initialize_from_split
+
+        return initialize_from_split(self, smaller, self.prepare(data), phase)
+
+
+def _config_property(name: str) -> property:
+    return property(lambda self: getattr(self.config, name), doc=f"The configuration's ``{name}`` (read-only).")
+
+
+for _name in OPTIONS:  # the options, read from the one configuration
+    if _name != "transition_features":  # the model's resolved ``features``
+        setattr(InputDrivenARHMM, _name, _config_property(_name))
 
 
 def _lagged_increments(state: Tensor, count: int) -> Tensor:

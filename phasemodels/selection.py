@@ -6,13 +6,14 @@ single demonstration in time for held-out scoring, and plots the criterion.
 
 from __future__ import annotations
 
+import functools
 import os
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from inference.selection import DEFAULT_SPLIT_FRACTION, SelectionResult
+from inference.selection import DEFAULT_SPLIT_FRACTION, PhaseFit, SelectionResult
 from inference.selection import select_phases as select_phases_generic
 
 from .demonstration import MIN_SAMPLES, Demonstration
@@ -30,7 +31,7 @@ def select_phases(
     demos: Sequence[Demonstration],
     max_phases: int = 8,
     criterion: str = "bic",
-    transition_features: str | FeatureFunction = "force",
+    transition_features: str | FeatureFunction | None = None,
     restarts: int = 3,
     seed: int = 0,
     count: str = "model",
@@ -39,6 +40,9 @@ def select_phases(
     heldout: Sequence[Demonstration] | None = None,
     progress: bool | None = None,
     fit_options: dict[str, Any] | None = None,
+    warm_start: bool | str = False,
+    n_jobs: int = 1,
+    on_fit: Callable[[PhaseFit], Any] | None = None,
     **model_options: Any,
 ) -> SelectionResult:
     """Fit an :class:`InputDrivenARHMM` for each K in ``min_phases .. max_phases`` and choose K.
@@ -48,18 +52,23 @@ def select_phases(
 
     Args:
         demos: the demonstrations (all of one column layout).
-        transition_features: passed to every model (``"force"``, ``"state"``, ...).
+        transition_features: passed to every model (``"force"``, ``"state"``, ...; default the preset's).
         fit_options: more options of :func:`inference.fit_em` (``max_iter``, ``tol``).
-        model_options: more options of :class:`InputDrivenARHMM` (``l2``, ``ridge``, ...).
+        warm_start: start one run of every K but the first from the fit of K - 1 with a
+            phase split (:mod:`phasemodels.splitting`), besides the seeded restarts
+            (``"replace"``: in place of the last of them; see :func:`inference.select_phases`).
+        n_jobs: processes fitting the K values' seeded restarts in parallel (see
+            :func:`inference.select_phases`).
+        on_fit: called with an :class:`inference.selection.PhaseFit` as each K finishes
+            (:func:`inference.selection.describe_phase_fit` makes it a line).
+        model_options: more options of :class:`InputDrivenARHMM` (``preset``, ``ridge``, ...).
 
     Returns:
         The :class:`inference.selection.SelectionResult`; ``result.best_model`` is
         fitted to all the demonstrations.
     """
-
-    def make_model(n_phases: int) -> InputDrivenARHMM:
-        return InputDrivenARHMM(n_phases, transition_features, **model_options)
-
+    # A partial, not a closure: worker processes (n_jobs > 1) unpickle it.
+    make_model = functools.partial(InputDrivenARHMM, transition_features=transition_features, **model_options)
     return select_phases_generic(
         demos,
         make_model,
@@ -72,6 +81,9 @@ def select_phases(
         min_phases=min_phases,
         progress=progress,
         split=split_demonstration_in_time,
+        warm_start=warm_start,
+        n_jobs=n_jobs,
+        on_fit=on_fit,
         **(fit_options or {}),
     )
 
@@ -100,7 +112,7 @@ _NEWTON_COPIES = 2
 
 def max_supported_phases(
     demos: Sequence[Demonstration],
-    transition_features: str | FeatureFunction = "force",
+    transition_features: str | FeatureFunction | None = None,
     memory_bytes: int | None = None,
     **model_options: Any,
 ) -> PhaseBound:
@@ -122,7 +134,8 @@ def max_supported_phases(
     """
     first = demos[0]
     steps = [demo.num_samples - 1 for demo in demos]
-    per_step = first.state_dim + (first.wrench_dim if model_options.get("wrench_observation") else 0)
+    wrench_observed = InputDrivenARHMM(1, transition_features, **model_options).wrench_observation
+    per_step = first.state_dim + (first.wrench_dim if wrench_observed else 0)
     observed = sum(steps) * per_step
     memory = _physical_memory() if memory_bytes is None else memory_bytes
 

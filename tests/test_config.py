@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -13,15 +12,13 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 import inference
+from helpers.processes import ROOT, child_environment
 from phasemodels.cli import main
 from phasemodels.config import OPTIONS, PRESETS, ModelConfig, resolve_config
 from phasemodels.io import save_demonstrations
 from phasemodels.model import InputDrivenARHMM
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 def _changed_value(name: str, base: ModelConfig):
     """A value of option ``name`` other than ``base``'s, valid once the flag it needs is on."""
@@ -181,16 +178,15 @@ def test_exact_inference_with_every_option_on_never_imports_pyro(tmp_path):
         assert "pyro" not in sys.modules, sorted(name for name in sys.modules if name.startswith("pyro"))
         """
     )
-    environment = dict(os.environ, PYTHONPATH=ROOT, PYTHONWARNINGS="ignore")
-    result = subprocess.run([sys.executable, "-c", script], env=environment, capture_output=True, text=True, timeout=300)
+    result = subprocess.run([sys.executable, "-c", script], env=child_environment(PYTHONWARNINGS="ignore"),
+                            capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
 
 
 def test_the_documentation_lists_every_option_with_both_presets_values():
     from phasemodels.config import _show
 
-    with open(os.path.join(ROOT, "docs", "model.md")) as handle:
-        text = handle.read()
+    text = (ROOT / "docs" / "model.md").read_text()
     rows = {line.split("|")[1].strip(" `"): [cell.strip() for cell in line.split("|")[3:5]]
             for line in text.splitlines() if line.startswith("| `")}
     assert set(rows) >= set(OPTIONS)

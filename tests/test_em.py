@@ -111,7 +111,7 @@ class StarvedPhaseModel(pm.InputDrivenARHMM):
 
 def test_a_phase_without_data_is_reseeded_not_nan(sampled):
     _, demos = sampled
-    model = StarvedPhaseModel(4)
+    model = StarvedPhaseModel(4, preset="paper")
     result = inference.fit_em(model, demos[:1], restarts=1, seed=0, max_iter=300)
     assert (0, 0, 3) in result.reseeded
     assert math.isfinite(result.log_likelihood)

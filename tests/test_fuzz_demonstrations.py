@@ -59,7 +59,7 @@ def model_file(tmp_path_factory) -> Path:
     directory = tmp_path_factory.mktemp("fuzz")
     paths = save_demonstrations(sample_demonstrations(reference_model(2), 2, 60, seed=0), directory)
     model = directory / "model.safetensors"
-    assert main(["fit", *map(str, paths), "--phases", "1", "--restarts", "1", "--max-iter", "5", "--no-primitives",
+    assert main(["fit", *map(str, paths), "--phases", "1", "--restarts", "1", "--max-iter", "5", "--preset", "paper", "--no-primitives",
                  "--out", str(model)]) == 0
     return model
 

@@ -15,7 +15,6 @@ import inference
 import phasemodels as pm
 from helpers.enumeration import enumerate_paths, enumerated_filter
 from helpers.models import complete_data_objective, fitted_model
-from helpers.processes import run_cli
 from inference import duration
 from phasemodels.modelfile import load_model, save_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
@@ -232,26 +231,7 @@ def test_model_file_round_trip(tmp_path):
     loaded, header = load_model(save_model(model, tmp_path / "m.safetensors"))
     assert header.options["min_duration"] == 4 and loaded.min_duration == 4
     np.testing.assert_array_equal(inference.viterbi(loaded, demos).numpy(), inference.viterbi(model, demos).numpy())
-    # Models without the constraint keep files older readers accept: no entry.
-    plain = pm.InputDrivenARHMM(2, **OPTIONS, preset="paper").build(model.state_names, model.wrench_names)
-    plain.load_state_dict(model.state_dict())
-    _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
-    assert "min_duration" not in header.options
 
 
 
 
-def test_fit_flag(tmp_path):
-    from phasemodels.io import save_demonstrations
-
-    paths = save_demonstrations(sample_demonstrations(reference_model(2), 1, 150, seed=0), tmp_path)
-    out = tmp_path / "model.safetensors"
-    common = (*paths, "--phases", 2, "--restarts", 1, "--max-iter", 5, "--no-primitives", "--out", out)
-    for bad, fragment in (("0", "--min-duration"), ("3", "--ordered")):
-        extra = () if bad == "3" else ("--ordered",)
-        result = run_cli("fit", *common, *extra, "--min-duration", bad, cwd=tmp_path)
-        assert result.returncode == 2 and fragment in result.stderr and not out.exists(), result.stderr
-    result = run_cli("fit", *common, "--ordered", "--min-duration", 3, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    loaded, header = load_model(out)
-    assert header.options["min_duration"] == 3 and header.options["ordered"] and loaded.min_duration == 3

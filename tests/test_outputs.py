@@ -33,7 +33,7 @@ def workspace(tmp_path_factory) -> Path:
     """Two small demonstrations, a model fitted on them, a plot, labels and simulated and demo output."""
     directory = tmp_path_factory.mktemp("outputs")
     save_demonstrations(sample_demonstrations(reference_model(2), 2, 120, seed=0), directory)
-    fit = ["fit", *_demos(directory), "--phases", "1", "--restarts", "1", "--max-iter", "5", "--no-primitives"]
+    fit = ["fit", *_demos(directory), "--phases", "1", "--restarts", "1", "--max-iter", "5", "--preset", "paper", "--no-primitives"]
     assert main([*fit, "--out", str(directory / "model.safetensors")]) == 0
     os.link(directory / "demo_000.csv", directory / "alias.csv")  # the same file by another name
     for name, text in (("labels.csv", "keep me\n"), ("bic.png", "keep me too\n"),
@@ -51,7 +51,7 @@ def _snapshot(directory: Path) -> dict[str, bytes]:
     return {str(path.relative_to(directory)): path.read_bytes() for path in sorted(directory.rglob("*")) if path.is_file()}
 
 
-FIT = ["fit", "DEMOS", "--phases", "1", "--restarts", "1", "--max-iter", "5", "--no-primitives"]
+FIT = ["fit", "DEMOS", "--phases", "1", "--restarts", "1", "--max-iter", "5", "--preset", "paper", "--no-primitives"]
 CASES = {
     # --force never replaces a file the same command reads
     "fit --out a demonstration": (FIT + ["--out", "demo_000.csv", "--force"], "is also an input"),
@@ -162,7 +162,7 @@ def test_outputs_into_an_unwritable_directory_are_refused_before_the_work(worksp
 
 
 # Two processes fit and save the same model path at the same moment.
-CONCURRENT_FIT = ["fit", "DEMOS", "--phases", "1", "--restarts", "1", "--max-iter", "5", "--no-primitives"]
+CONCURRENT_FIT = ["fit", "DEMOS", "--phases", "1", "--restarts", "1", "--max-iter", "5", "--preset", "paper", "--no-primitives"]
 
 
 def test_two_writers_of_one_model_path_one_succeeds(workspace, tmp_path):

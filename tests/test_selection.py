@@ -68,7 +68,7 @@ def test_bic_chooses_the_true_number_of_phases(true_k):
 
 
 def test_parameter_count_matches_a_hand_count():
-    model = InputDrivenARHMM(2, "force").build(("x", "y", "z"), ("fx", "fy", "fz"))
+    model = InputDrivenARHMM(2, "force", preset="paper").build(("x", "y", "z"), ("fx", "fy", "fz"))
     k, m, w = 2, 3, 3
     d = w + 1  # force features [fx, fy, fz, 1]
     dynamics = k * (m * m + m * (w + 1) + m * (m + 1) // 2)  # A_k 9, B_k with offset 12, Sigma_k 6: 2 x 27 = 54
@@ -80,7 +80,7 @@ def test_parameter_count_matches_a_hand_count():
 
 @pytest.mark.parametrize("k", [1, 2, 3, 4, 8])
 def test_paper_count_is_k_squared_plus_2k_minus_1(k):
-    model = InputDrivenARHMM(k).build(("x", "y", "z"), ("fx", "fy", "fz"))
+    model = InputDrivenARHMM(k, preset="paper").build(("x", "y", "z"), ("fx", "fy", "fz"))
     assert model.num_free_parameters("paper") == k**2 + 2 * k - 1
 
 
@@ -110,7 +110,9 @@ def test_heldout_leave_one_out_picks_a_sensible_k():
     # badly to the left-out demonstration's start position (measured: a 2-phase model
     # then scores below a 1-phase one on held-out data).
     demos = sample_demonstrations(reference_model(2), 5, 300, seed=0)
-    result = select_phases(demos, max_phases=3, criterion="heldout", restarts=1, fit_options=FIT_OPTIONS)
+    # The paper's model, which the figures below were measured with (the contact model
+    # scores 16.08 vs 18.50 here: its wrench term adds the same to both).
+    result = select_phases(demos, max_phases=3, criterion="heldout", restarts=1, fit_options=FIT_OPTIONS, preset="paper")
     scores = result.table.set_index("K")[HELDOUT_COLUMN]
     # One phase cannot explain two velocities: it loses about 9 nats per step here
     # (measured 13.95 vs 22.93), far beyond any fold-to-fold noise; a third phase ties (22.92).
@@ -124,9 +126,9 @@ def test_heldout_splits_a_single_demonstration_in_time(two_phase_demos):
     first, rest = split_demonstration_in_time(demo, 0.7)
     assert (first.num_samples - 1) + (rest.num_samples - 1) == demo.num_samples - 1  # every step in one part
     assert first.time[-1] == rest.time[0]
-    result = select_phases([demo], min_phases=2, max_phases=2, criterion="heldout", restarts=1, seed=3)
+    result = select_phases([demo], min_phases=2, max_phases=2, criterion="heldout", restarts=1, seed=3, preset="paper")
     # The score is that of a fit to the first 70 % on the rest (a fresh fit, same seed).
-    model = InputDrivenARHMM(2)
+    model = InputDrivenARHMM(2, preset="paper")
     inference.fit_em(model, [first], restarts=1, seed=3)
     expected = float(inference.posterior(model, [rest]).log_likelihood.sum()) / (rest.num_samples - 1)
     assert result.table[HELDOUT_COLUMN].iloc[0] == pytest.approx(expected, rel=1e-12)
@@ -134,7 +136,7 @@ def test_heldout_splits_a_single_demonstration_in_time(two_phase_demos):
     # on this data a 1-phase model even scores higher, so prefer several demonstrations.)
     # The generic driver needs a way to split, and says so.
     with pytest.raises(ValueError, match="split it in time"):
-        select_phases_generic([demo], lambda k: InputDrivenARHMM(k), max_phases=1, criterion="heldout", restarts=1)
+        select_phases_generic([demo], lambda k: InputDrivenARHMM(k, preset="paper"), max_phases=1, criterion="heldout", restarts=1)
 
 
 def test_separate_heldout_data_is_scored(two_phase_demos):

@@ -8,7 +8,6 @@ import inference
 import phasemodels as pm
 from helpers.enumeration import enumerate_paths
 from helpers.models import fitted_model, reference_log_joint
-from phasemodels.cli import build_parser
 from phasemodels.modelfile import load_model, save_model
 
 # Binds for some phases and directions of the synthetic reference model's wrench (its
@@ -65,17 +64,5 @@ def test_the_wrench_options_are_recorded_in_the_model_file(tmp_path, name, value
     loaded, header = load_model(save_model(model, tmp_path / "option.safetensors"))
     assert header.options[name] == value and getattr(loaded, name) == value
     assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
-    plain, _ = fitted_model(dict(wrench_observation=True))
-    _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
-    assert name not in header.options  # files without it read as before
 
 
-def test_fit_flag_and_its_check():
-    parser = build_parser()
-    args = parser.parse_args(["fit", "demo.csv", "--wrench-observation", "--wrench-min-std", "0.2", "--out", "m.safetensors"])
-    assert args.wrench_min_std == 0.2
-    assert parser.parse_args(["fit", "demo.csv", "--out", "m.safetensors"]).wrench_min_std == 0.0
-    with pytest.raises(SystemExit):
-        parser.parse_args(["fit", "demo.csv", "--wrench-min-std", "-1", "--out", "m.safetensors"])
-    with pytest.raises(ValueError, match="wrench_min_std"):
-        pm.InputDrivenARHMM(2, wrench_observation=True, wrench_min_std=-0.1, preset="paper")

@@ -14,9 +14,7 @@ import torch
 import inference
 import phasemodels as pm
 from helpers.models import fitted_model
-from helpers.processes import run_cli
 from phasemodels.demonstration import Demonstration
-from phasemodels.modelfile import load_model
 from phasemodels.synthetic import reference_model, sample_demonstrations
 from phasemodels.wrench_observation import WrenchObservation
 
@@ -120,21 +118,6 @@ def test_bad_degrees_of_freedom_are_refused():
             pm.InputDrivenARHMM(2, wrench_observation=True, wrench_dof=bad, preset="paper")
     with pytest.raises(ValueError, match="wrench_observation"):
         pm.InputDrivenARHMM(2, wrench_dof=DOF, preset="paper")
-
-
-def test_fit_flag(tmp_path):
-    from phasemodels.io import save_demonstrations
-
-    paths = save_demonstrations(sample_demonstrations(reference_model(2), 1, 150, seed=0), tmp_path)
-    out = tmp_path / "model.safetensors"
-    common = (*paths, "--phases", 2, "--restarts", 1, "--max-iter", 5, "--no-primitives", "--out", out)
-    for extra, fragment in ((("--wrench-observation", "--wrench-dof", "0"), "--wrench-dof"), (("--wrench-dof", "4"), "--wrench-observation")):
-        result = run_cli("fit", *common, *extra, cwd=tmp_path)
-        assert result.returncode == 2 and fragment in result.stderr and not out.exists(), result.stderr
-    result = run_cli("fit", *common, "--wrench-observation", "--wrench-dof", 4, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    loaded, header = load_model(out)
-    assert header.options["wrench_dof"] == 4 and loaded.wrench_dof == 4
 
 
 def test_exact_inference_with_every_option_imports_no_pyro():
