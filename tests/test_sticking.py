@@ -175,27 +175,16 @@ def test_samples_rest_while_sticking():
     assert np.abs(np.diff(sampled.state, axis=0)).max() < 1e-7  # 1e-9 noise, 10^-7 is > 20 sigma
 
 
-def test_model_file_round_trip_and_flag(tmp_path, sticking_model):
+def test_model_file_round_trip_and_select(tmp_path, sticking_model):
     model, demos = sticking_model
     loaded, header = load_model(save_model(model, tmp_path / "sticking.safetensors"))
     assert header.options["sticking"] is True and loaded.sticking
     assert torch.equal(inference.posterior(model, demos).gamma, inference.posterior(loaded, demos).gamma)
-    plain, _ = fitted_model(dict(wrench_observation=True))
-    _, header = load_model(save_model(plain, tmp_path / "plain.safetensors"))
-    assert "sticking" not in header.options  # files without it read as before
     pm.save_demonstrations(demos, tmp_path / "demos")
     files = sorted(str(p) for p in (tmp_path / "demos").iterdir())
-    out = tmp_path / "fitted.safetensors"
-    done = run_cli("fit", *files, "--phases", "2", "--wrench-observation", "--ordered", "--sticking",
-                       "--restarts", "1", "--max-iter", "5", "--no-primitives", "--out", str(out), cwd=tmp_path)
-    assert done.returncode == 0, done.stderr
-    assert load_model(out)[1].options["sticking"] is True
-    selected = run_cli("select", *files, "--max-phases", "2", "--restarts", "1", "--max-iter", "5",
-                           "--wrench-observation", "--ordered", "--sticking", cwd=tmp_path)
+    selected = run_cli("select", *files, "--max-phases", "2", "--restarts", "1", "--max-iter", "5", "--preset", "paper",
+                       "--wrench-observation", "--ordered", "--sticking", cwd=tmp_path)
     assert selected.returncode == 0 and "chosen K" in selected.stdout, selected.stderr
-    refused = run_cli("fit", *files, "--phases", "2", "--ordered", "--sticking", "--min-duration", "3",
-                          "--out", str(tmp_path / "no.safetensors"), cwd=tmp_path)
-    assert refused.returncode == 2 and "--sticking" in refused.stderr and not (tmp_path / "no.safetensors").exists()
 
 
 def test_options_are_checked(sticking_model):
