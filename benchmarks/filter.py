@@ -6,17 +6,21 @@ the phase decision, the safety check and the impedance primitive's command. The
 readings replay a simulated valley demonstration, so the filter sees realistic data.
 Torch runs single-threaded, as in :meth:`robot.Sequencer.run`.
 
-Prints JSON: per K (3 and 10), the median and 99th percentile in microseconds of
-the whole tick (with the numpy :class:`robot.fast_filter.FastPhaseFilter`, the
-sequencer's default, and with the torch filter) and of each filter's update alone.
+Prints JSON: per preset (the contact model, 3 K HMM states with its sticking
+sub-states, and the paper's; both mirrored about the valley's x) and K (4 and 10),
+the median and 99th percentile in microseconds of the whole tick (with the numpy
+:class:`robot.fast_filter.FastPhaseFilter`, the sequencer's default, and with the
+torch filter) and of each filter's update alone, and the load average beside them.
+Pin it to a quiet core for the figures (``taskset -c 1``).
 
-    python benchmarks/filter.py [--ticks 2000]
+    python benchmarks/filter.py [--ticks 2000] [--phases 4 10]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 
@@ -30,7 +34,7 @@ from robot.backend import RobotReading
 from robot.fast_filter import FastPhaseFilter
 from robot.sim import simulate_demonstrations
 
-MODEL_OPTIONS = {"wrench_observation": True, "mirror": "x", "ordered": True}
+PRESETS = ("contact", "paper")
 
 
 def readings(demo, ticks: int) -> list[RobotReading]:
@@ -74,21 +78,25 @@ def time_ticks(model, primitives, samples: list[RobotReading]) -> dict[str, dict
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=2000, help="ticks per measurement")
+    parser.add_argument("--phases", type=int, nargs="+", default=[4, 10], help="numbers of phases K")
     arguments = parser.parse_args()
     demos = simulate_demonstrations("valley", 2, 0)
-    results = {"model_options": MODEL_OPTIONS, "ticks": arguments.ticks}
-    for num_phases in (3, 10):
-        model = pm.InputDrivenARHMM(num_phases, **MODEL_OPTIONS)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", inference.ConvergenceWarning)
-            inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20)
-        primitives = robot.learn_primitives(model, demos)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            results[f"K={num_phases}"] = time_ticks(model, primitives, readings(demos[0], arguments.ticks))
-        finally:
-            torch.set_num_threads(threads)
+    results = {"ticks": arguments.ticks, "load_average": os.getloadavg()}
+    for preset in PRESETS:
+        for num_phases in arguments.phases:
+            model = pm.InputDrivenARHMM(num_phases, preset=preset, mirror="x")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", inference.ConvergenceWarning)
+                inference.fit_em(model, demos, restarts=1, seed=0, max_iter=20)
+            primitives = robot.learn_primitives(model, demos)
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                entry = time_ticks(model, primitives, readings(demos[0], arguments.ticks))
+            finally:
+                torch.set_num_threads(threads)
+            results[f"{preset} K={num_phases} ({model.num_hmm_states} states)"] = entry
+    results["load_average_after"] = os.getloadavg()
     print(json.dumps(results, indent=2))
 
 

@@ -31,7 +31,7 @@ from .sticking import (
 )
 from .symmetry import flip_mask, mirror_signs, reflect
 from .transitions import LogTransitionCache, SoftmaxTransitions
-from .wrench_observation import WrenchObservation, contact_coordinates
+from .wrench_observation import StudentTWrenchObservation, WrenchObservation, contact_coordinates
 
 
 @dataclass(frozen=True)
@@ -189,11 +189,12 @@ class InputDrivenARHMM(nn.Module):
         dynamics = LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype, self.dynamics_order)
         self.emissions = nn.ModuleList([dynamics])
         if self.wrench_observation:
-            self.emissions.append(
-                WrenchObservation(
-                    self._num_classes, w, self.covariance_floor, self.dtype, min_std=self.wrench_min_std, dof=self.wrench_dof
-                )
-            )
+            classes, floor, spread = self._num_classes, self.covariance_floor, self.wrench_min_std
+            if self.wrench_dof is None:
+                observation = WrenchObservation(classes, w, floor, self.dtype, min_std=spread)
+            else:
+                observation = StudentTWrenchObservation(classes, w, floor, self.dtype, self.wrench_dof, min_std=spread)
+            self.emissions.append(observation)
         self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
         if self.sticking:
             self.sticking_state = StickingSubstate(m, self.covariance_floor, self.dtype)

@@ -22,8 +22,8 @@ about 20 % harder or softer from one demonstration to the next (and tilts the
 force by a few degrees), a spread that one or two demonstrations do not show
 within a phase. The M-step is the exact maximiser under that constraint.
 
-An optional ``dof`` nu makes the density over the contact coordinates a multivariate
-Student t with nu degrees of freedom (same location and scale matrix). A contact
+With ``dof`` nu (:class:`StudentTWrenchObservation`) the density over the contact
+coordinates is a multivariate Student t with nu degrees of freedom (same location and scale matrix). A contact
 onset is an impact: its first sample can carry several times the force of the
 contact that follows (a box hitting a wall), and under a Gaussian that one sample
 widens the phase's covariance or pulls the phase's first steps into a class of
@@ -73,15 +73,16 @@ def check_dof(dof: float | None) -> float | None:
 
 
 class WrenchObservation(nn.Module):
-    """Per-phase wrench mean and covariance with a closed-form MAP M-step.
+    """Per-phase Gaussian over the wrench's contact coordinates, with a closed-form MAP M-step.
 
     The covariance has the inverse-Wishart floor of :mod:`inference.regression`,
     ``covariance_floor`` times the mean variance of the wrench over the data, and
-    its eigenvalues are at least ``min_std ** 2`` (see the module docstring). With
-    ``dof`` the density is a Student t with that many degrees of freedom.
+    its eigenvalues are at least ``min_std ** 2`` (see the module docstring).
+    :class:`StudentTWrenchObservation` is the heavy-tailed variant.
     """
 
     observed_early = True
+    dof: float | None = None  # the Gaussian: no degrees of freedom
 
     def __init__(
         self,
@@ -92,12 +93,10 @@ class WrenchObservation(nn.Module):
         force_scale: float = 1.0,
         torque_scale: float = 0.1,
         min_std: float = 0.0,
-        dof: float | None = None,
     ):
         super().__init__()
         if not min_std >= 0:
             raise ValueError(f"min_std must be non-negative, got {min_std!r}")
-        self.dof = check_dof(dof)
         self.num_phases, self.wrench_dim, self.covariance_floor = num_phases, wrench_dim, covariance_floor
         self.force_scale, self.torque_scale, self.min_std = force_scale, torque_scale, float(min_std)
         eye = torch.eye(wrench_dim, dtype=dtype)
@@ -131,16 +130,12 @@ class WrenchObservation(nn.Module):
         a second of imports on first use.
         """
         coordinates, log_jacobian = self.contact_coordinates(data.wrench)
-        squares = self.squared_distances(coordinates)
-        w = self.wrench_dim
         log_det = self.scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-        if self.dof is None:
-            density = -0.5 * squares - log_det - 0.5 * w * math.log(2.0 * math.pi)
-        else:
-            nu = float(self.dof)
-            constant = math.lgamma(0.5 * (nu + w)) - math.lgamma(0.5 * nu) - 0.5 * w * math.log(nu * math.pi)
-            density = constant - log_det - 0.5 * (nu + w) * torch.log1p(squares / nu)
-        return density + log_jacobian[..., None]
+        return self.whitened_log_density(self.squared_distances(coordinates)) - log_det + log_jacobian[..., None]
+
+    def whitened_log_density(self, squares: Tensor) -> Tensor:
+        """The standard density of a whitened point at squared distance ``squares`` from the centre."""
+        return -0.5 * squares - 0.5 * self.wrench_dim * math.log(2.0 * math.pi)
 
     def squared_distances(self, coordinates: Tensor) -> Tensor:
         """``(..., K)`` squared whitened distances ``|L_k^-1 (c - mu_k)|^2`` of contact coordinates ``(..., w)``."""
@@ -151,11 +146,8 @@ class WrenchObservation(nn.Module):
         return whitened.square().sum(-2).T.reshape(*coordinates.shape[:-1], self.num_phases)
 
     def scale_weights(self, coordinates: Tensor) -> Tensor:
-        """``(n, K)`` E[u | c, class k] = (nu + w) / (nu + delta^2) of contact coordinates ``(n, w)``
-        under the current parameters (ones for the Gaussian and for the first M-step of a fit)."""
-        if self.dof is None or self.starting:
-            return coordinates.new_ones(coordinates.shape[0], self.num_phases)
-        return (self.dof + self.wrench_dim) / (self.dof + self.squared_distances(coordinates))
+        """``(n, K)`` the E-step's weight of every step in the M-step's mean and scatter: ones for the Gaussian."""
+        return coordinates.new_ones(coordinates.shape[0], self.num_phases)
 
     def m_step(self, data, gamma: Tensor) -> None:
         """Weighted mean and (floored) covariance of c(w) from phase posteriors ``gamma (N, T, K)``.
@@ -166,8 +158,8 @@ class WrenchObservation(nn.Module):
         through ``-log d - s / d`` each, whose maximum over ``d >= min_std ** 2`` is
         ``max(s, min_std ** 2)``.
 
-        With ``dof`` the E-step's scale weights u (:meth:`scale_weights`, from the
-        parameters before this update) weight the mean and the scatter, while the
+        The E-step's scale weights u (:meth:`scale_weights`, from the parameters before
+        this update; ones for the Gaussian) weight the mean and the scatter, while the
         log-determinant keeps the phase weights: the covariance is the u-weighted
         scatter (plus the floor) over the sum of the phase weights.
         """
@@ -195,3 +187,40 @@ class WrenchObservation(nn.Module):
         """A mean and a symmetric covariance per phase."""
         w = self.wrench_dim
         return self.num_phases * (w + w * (w + 1) // 2)
+
+
+class StudentTWrenchObservation(WrenchObservation):
+    """The wrench term with a multivariate Student t of ``dof`` degrees of freedom in place of the Gaussian.
+
+    EM treats the t as a Gaussian scale mixture: the E-step's weight of a step in its
+    class is ``E[u] = (nu + w) / (nu + delta^2)``, small for a step far out (a contact's
+    impact sample), so that such a step neither widens its phase nor moves its mean.
+    """
+
+    def __init__(
+        self,
+        num_phases: int,
+        wrench_dim: int,
+        covariance_floor: float,
+        dtype: torch.dtype,
+        dof: float,
+        force_scale: float = 1.0,
+        torque_scale: float = 0.1,
+        min_std: float = 0.0,
+    ):
+        super().__init__(num_phases, wrench_dim, covariance_floor, dtype, force_scale, torque_scale, min_std)
+        if check_dof(dof) is None:
+            raise ValueError("a Student t needs its degrees of freedom")
+        self.dof = check_dof(dof)
+
+    def whitened_log_density(self, squares: Tensor) -> Tensor:
+        """The standard multivariate t's log density at squared distance ``squares``."""
+        nu, w = self.dof, self.wrench_dim
+        constant = math.lgamma(0.5 * (nu + w)) - math.lgamma(0.5 * nu) - 0.5 * w * math.log(nu * math.pi)
+        return constant - 0.5 * (nu + w) * torch.log1p(squares / nu)
+
+    def scale_weights(self, coordinates: Tensor) -> Tensor:
+        """``(n, K)`` E[u | c, class k] under the current parameters (ones for the first M-step of a fit)."""
+        if self.starting:
+            return coordinates.new_ones(coordinates.shape[0], self.num_phases)
+        return (self.dof + self.wrench_dim) / (self.dof + self.squared_distances(coordinates))

@@ -74,7 +74,7 @@ class FastPhaseFilter:
 
         from phasemodels.dynamics import LinearGaussianDynamics
         from phasemodels.sticking import WRENCH_CLASSES
-        from phasemodels.wrench_observation import WrenchObservation
+        from phasemodels.wrench_observation import StudentTWrenchObservation, WrenchObservation
 
         if not getattr(model, "is_built", False):
             raise ValueError("model: the fast filter needs a fitted model")
@@ -83,7 +83,8 @@ class FastPhaseFilter:
         if getattr(model, "min_duration", 1) != 1:
             raise ValueError("model: the fast filter has no minimum phase duration; use inference.PhaseFilter")
         kinds = [type(component) for component in model.emissions]
-        if kinds not in ([LinearGaussianDynamics], [LinearGaussianDynamics, WrenchObservation]):
+        wrench_terms = ([], [WrenchObservation], [StudentTWrenchObservation])
+        if kinds[:1] != [LinearGaussianDynamics] or kinds[1:] not in wrench_terms:
             raise ValueError(f"model: the fast filter knows dynamics and the wrench term, not {kinds}")
         dynamics = model.dynamics
         self.num_states = model.n_phases

@@ -16,7 +16,7 @@ import phasemodels as pm
 from helpers.models import fitted_model
 from phasemodels.demonstration import Demonstration
 from phasemodels.synthetic import reference_model, sample_demonstrations
-from phasemodels.wrench_observation import WrenchObservation
+from phasemodels.wrench_observation import StudentTWrenchObservation
 
 DOF = 4.0
 OPTIONS = dict(wrench_observation=True, wrench_dof=DOF)
@@ -52,7 +52,7 @@ def test_m_step_is_the_optimum_of_the_scale_mixture_objective_and_raises_the_mar
     # Autograd's gradient of the augmented objective vanishes at the closed-form step ...
     mean = observation.mean.clone().requires_grad_()
     scale_tril = observation.scale_tril.clone().requires_grad_()
-    probe = WrenchObservation(observation.num_phases, observation.wrench_dim, 0.0, torch.float64, dof=DOF)
+    probe = StudentTWrenchObservation(observation.num_phases, observation.wrench_dim, 0.0, torch.float64, DOF)
     probe.prior_scale = observation.prior_scale
     probe.mean, probe.scale_tril = mean, scale_tril
     objective = scale_mixture_objective(probe, coordinates, gamma[data.mask], weights)
