@@ -52,8 +52,9 @@ def _add_bag_topics(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wrench-topic", help="WrenchStamped topic, for ROS bags")
 
 
-def _load_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
-    """Demonstrations from CSV/Parquet files, or from ROS bags when topics are given."""
+def _load_demos(paths: Sequence[str], args: argparse.Namespace, orientation_reference=None) -> list:
+    """Demonstrations from CSV/Parquet files, or from ROS bags when topics are given, with one rotation
+    chart: relative to ``orientation_reference`` (a model's), else to the first file's first orientation."""
     from phasemodels.io import DemonstrationFileError, load_demonstrations
 
     if args.pose_topic or args.wrench_topic:
@@ -61,14 +62,14 @@ def _load_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
             raise UsageError("ROS bags need both --pose-topic and --wrench-topic")
         from phasemodels.rosbag import load_rosbag
 
-        demos = [load_rosbag(paths[0], args.pose_topic, args.wrench_topic)]
+        demos = [load_rosbag(paths[0], args.pose_topic, args.wrench_topic, orientation_reference)]
         reference = demos[0].orientation_reference  # one chart for all bags, as for files
         demos += [load_rosbag(path, args.pose_topic, args.wrench_topic, reference) for path in paths[1:]]
         return demos
     for path in paths:
         if Path(path).suffix.lower() in BAG_SUFFIXES or Path(path).is_dir():
             raise DemonstrationFileError(path, "looks like a ROS bag; give --pose-topic and --wrench-topic")
-    return load_demonstrations(list(paths))
+    return load_demonstrations(list(paths), orientation_reference)
 
 
 def _load_fittable_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
@@ -464,7 +465,7 @@ def run_segment(args: argparse.Namespace) -> int:
 
     out = check_output(args.out, args.force, [args.model, args.demo]) if args.out else None
     model, _ = load_model(args.model)
-    (demo,) = _load_demos([args.demo], args)
+    (demo,) = _load_demos([args.demo], args, model.orientation_reference)  # measured as the fit measured its files
     table = segmentation_table(model, demo)
     if out is None:
         table.to_csv(sys.stdout, index=False)

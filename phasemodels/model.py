@@ -145,6 +145,11 @@ class InputDrivenARHMM(nn.Module):
         self.wrench_names: tuple[str, ...] | None = None
         self.transitions: SoftmaxTransitions | None = None
         self.emissions = nn.ModuleList()
+        # The quaternion (scalar last) the state's rotation chart is relative to: the one the
+        # demonstrations the model was built on share (files loaded together share the first
+        # one's), kept in its file, so that segmenting and the sequencer measure orientation
+        # as the fit did. None without orientation, or when each demonstration has its own.
+        self.orientation_reference: np.ndarray | None = None
 
     # -- construction ------------------------------------------------------------------
 
@@ -221,6 +226,7 @@ class InputDrivenARHMM(nn.Module):
         batch = DemoBatch.from_demonstrations(data, dtype=self.dtype, device=device)
         if not self.is_built:
             self.build(batch.state_names, batch.wrench_names)
+            self.orientation_reference = _shared_orientation_reference([data] if isinstance(data, Demonstration) else data)
         elif (batch.state_names, batch.wrench_names) != (self.state_names, self.wrench_names):
             raise ValueError(
                 f"{batch.names[0]}: columns {batch.state_names + batch.wrench_names} do not match the model's "
@@ -538,6 +544,14 @@ def _config_property(name: str) -> property:
 for _name in OPTIONS:  # the options, read from the one configuration
     if _name != "transition_features":  # the model's resolved ``features``
         setattr(InputDrivenARHMM, _name, _config_property(_name))
+
+
+def _shared_orientation_reference(demos: Sequence[Demonstration]) -> np.ndarray | None:
+    """The orientation reference every demonstration has, or None."""
+    references = [demo.orientation_reference for demo in demos]
+    if references[0] is None or any(r is None or not np.array_equal(r, references[0]) for r in references):
+        return None
+    return np.asarray(references[0], dtype=np.float64).copy()
 
 
 def _lagged_increments(state: Tensor, count: int) -> Tensor:

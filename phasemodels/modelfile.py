@@ -11,7 +11,7 @@ The tensors are the model's ``state_dict`` (plus optional tensors named
      "hyperparameters": {"l2": 1.0, "ridge": 1.0, "covariance_floor": 1e-06},
      "options": {"wrench_observation": true, "wrench_min_std": 0.2, "wrench_dof": 4.0, "mirror": null,
                  "ordered": true, "min_duration": 1, "sticking": true, "dynamics_order": 2, "init": "auto"},
-     "dtype": "float64",
+     "dtype": "float64", "orientation_reference": null,
      "fit": {"log_likelihood": ..., "converged": true, "iterations": 12, "restarts": 3, "method": "em", ...},
      "extras": {...}, "extra_tensors": ["extras.stiffness", ...]}
 
@@ -137,6 +137,9 @@ class ModelHeader:
             from the paper's model).
         config: the model's whole :class:`~phasemodels.config.ModelConfig`.
         dtype: ``"float64"`` or ``"float32"``.
+        orientation_reference: the quaternion (scalar last) the state's rotation chart is
+            relative to, which files segmented with the model are measured against (None:
+            no orientation, or a file written before it was stored).
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).
         extra_tensors: the ``extras.*`` tensors, by name without the prefix.
@@ -154,6 +157,7 @@ class ModelHeader:
     options: dict[str, Any]
     config: ModelConfig
     dtype: str
+    orientation_reference: np.ndarray | None = None
     fit: dict[str, Any] = field(default_factory=dict)
     extras: dict[str, Any] = field(default_factory=dict)
     extra_tensors: dict[str, torch.Tensor] = field(default_factory=dict, repr=False)
@@ -257,6 +261,7 @@ def save_model(
         "hyperparameters": {name: model.config.to_dict()[name] for name in HYPERPARAMETERS},
         "options": {name: model.config.to_dict()[name] for name in STRUCTURE_OPTIONS},
         "dtype": dtype,
+        "orientation_reference": None if model.orientation_reference is None else [float(v) for v in model.orientation_reference],
         "fit": dict(fit_summary or {}),
         "extras": dict(extras or {}),
         "extra_tensors": sorted(name for name in tensors if name.startswith(EXTRAS_PREFIX)),
@@ -316,6 +321,8 @@ def load_model(
                 path, f"tensor {name!r} is not the mask the header's options imply ({_options_text(header)})"
             )
     model.load_state_dict(parameters)
+    if header["orientation_reference"] is not None:
+        model.orientation_reference = np.asarray(header["orientation_reference"], dtype=np.float64)
     extra = {name.removeprefix(EXTRAS_PREFIX): value for name, value in tensors.items() if name.startswith(EXTRAS_PREFIX)}
     return model, ModelHeader(
         path=str(path),
@@ -330,6 +337,7 @@ def load_model(
         options=dict(header["options"]),
         config=model.config,
         dtype=header["dtype"],
+        orientation_reference=model.orientation_reference,
         fit=header["fit"],
         extras=header["extras"],
         extra_tensors=extra,
@@ -436,7 +444,21 @@ def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
         raise ModelFileError(path, f"the header's dtype {_short(header['dtype'])} is not one of {sorted(DTYPES)}")
     _check_hyperparameters(path, header["hyperparameters"])
     _check_options(path, header["options"])
+    _check_orientation_reference(path, header)
     return header
+
+
+def _check_orientation_reference(path: Path, header: dict[str, Any]) -> None:
+    """The optional ``orientation_reference``: null, or a unit quaternion (files before it have none)."""
+    reference = header.setdefault("orientation_reference", None)
+    if reference is None:
+        return
+    if not (isinstance(reference, list) and len(reference) == 4 and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in reference
+    )) or abs(math.sqrt(sum(v * v for v in reference)) - 1.0) > 1e-6:
+        raise ModelFileError(
+            path, f"the header's orientation_reference is {_short(reference)}; it must be null or a unit quaternion [qx, qy, qz, qw]"
+        )
 
 
 def _check_hyperparameters(path: Path, hyperparameters: Mapping[str, Any]) -> None:
