@@ -26,7 +26,7 @@ from .regression import (
     whitened_residual_log_density,
 )
 from .softmax_regression import fit_softmax_regression, softmax_log_probabilities, softmax_objective
-from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
+from .warnings import ConvergenceWarning, LargestPhaseCountWarning, LikelihoodDecreaseWarning
 
 # Variational inference and MCMC import Pyro: these names load their module on first use.
 _LAZY = {
@@ -40,6 +40,7 @@ __all__ = [
     "EMResult",
     "Filtered",
     "HMMPotentials",
+    "LargestPhaseCountWarning",
     "LikelihoodDecreaseWarning",
     "NUTSResult",
     "OnlineModel",

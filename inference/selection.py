@@ -21,7 +21,7 @@ import pandas as pd
 
 from .em import EMModel, EMResult, fit_em
 from .queries import posterior
-from .warnings import ConvergenceWarning
+from .warnings import ConvergenceWarning, LargestPhaseCountWarning
 
 CRITERIA = ("bic", "aic", "heldout")
 HELDOUT_COLUMN = "heldout_log_likelihood_per_step"
@@ -244,6 +244,13 @@ def select_phases(
     column = HELDOUT_COLUMN if criterion == "heldout" else criterion
     values = table[column]
     best = int(table["K"][values.idxmax() if criterion == "heldout" else values.idxmin()])
+    if best == phases[-1] and len(phases) > 1:
+        warnings.warn(
+            f"{criterion} chose K = {best}, the largest number of phases tried: a larger max_phases may score "
+            "better still (or the model lacks what the data show, so that every extra phase pays)",
+            LargestPhaseCountWarning,
+            stacklevel=2,
+        )
     if unconverged:
         warnings.warn(
             f"EM did not converge for K = {', '.join(map(str, unconverged))} (the table's 'converged' column); "

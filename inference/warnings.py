@@ -7,3 +7,7 @@ class ConvergenceWarning(UserWarning):
 
 class LikelihoodDecreaseWarning(RuntimeWarning):
     """EM's objective went down by more than round-off: a bug or an inexact M-step."""
+
+
+class LargestPhaseCountWarning(UserWarning):
+    """Model selection chose the largest number of phases it tried: more might score better still."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import pandas as pd
 import pytest
@@ -57,6 +58,7 @@ def bic_choice(demos, true_k: int, seed: int) -> int:
 
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::inference.ConvergenceWarning")  # the K + 1 fits, by design (above)
+@pytest.mark.filterwarnings("ignore::inference.LargestPhaseCountWarning")  # each part tries up to its largest K
 @pytest.mark.parametrize("true_k", [2, 3, 4])
 def test_bic_chooses_the_true_number_of_phases(true_k):
     chosen = [
@@ -89,6 +91,7 @@ def two_phase_demos():
     return sample_demonstrations(reference_model(2), 3, 300, seed=0)
 
 
+@pytest.mark.filterwarnings("ignore::inference.LargestPhaseCountWarning")  # K tried up to the true one, by design
 def test_table_holds_the_criteria_and_the_chosen_model(two_phase_demos):
     result = select_phases(two_phase_demos, max_phases=2, restarts=1, count="paper")
     table = result.table
@@ -139,6 +142,7 @@ def test_heldout_splits_a_single_demonstration_in_time(two_phase_demos):
         select_phases_generic([demo], lambda k: InputDrivenARHMM(k, preset="paper"), max_phases=1, criterion="heldout", restarts=1)
 
 
+@pytest.mark.filterwarnings("ignore::inference.LargestPhaseCountWarning")  # K tried up to the true one, by design
 def test_separate_heldout_data_is_scored(two_phase_demos):
     heldout = sample_demonstrations(reference_model(2), 1, 300, seed=5)
     result = select_phases(two_phase_demos, max_phases=2, restarts=1, heldout=heldout)
@@ -147,6 +151,7 @@ def test_separate_heldout_data_is_scored(two_phase_demos):
     assert result.criterion == "bic" and result.best == 2
 
 
+@pytest.mark.filterwarnings("ignore::inference.LargestPhaseCountWarning")  # K tried up to the true one, by design
 def test_plot_marks_the_chosen_k(two_phase_demos):
     result = select_phases(two_phase_demos, max_phases=2, restarts=1)
     ax = plot_selection(result)
@@ -162,3 +167,11 @@ def test_bad_arguments(two_phase_demos):
         select_phases(two_phase_demos, max_phases=2, min_phases=3)
     with pytest.raises(ValueError, match="no data"):
         select_phases([], max_phases=2)
+
+
+def test_choosing_the_largest_k_tried_warns(two_phase_demos):
+    with pytest.warns(inference.LargestPhaseCountWarning, match="K = 2, the largest number of phases tried"):
+        assert select_phases(two_phase_demos, max_phases=2, restarts=1, preset="paper").best == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", inference.LargestPhaseCountWarning)
+        assert select_phases(two_phase_demos, max_phases=3, restarts=1, preset="paper").best == 2  # no warning
