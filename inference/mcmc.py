@@ -16,14 +16,13 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-import pyro
 import torch
 from pyro.infer import MCMC, NUTS
 from pyro.infer.autoguide import init_to_value
 from torch import Tensor
 
 from .messages import log_partition
-from .svi import PyroModel
+from .svi import PyroModel, bayesian_target
 
 
 @dataclass
@@ -83,11 +82,7 @@ def fit_nuts(
     """
     if num_samples < 1 or warmup_steps < 0:
         raise ValueError(f"num_samples must be at least 1 and warmup_steps non-negative, got {num_samples} and {warmup_steps}")
-    batch = model.prepare(data)
-    factory = model.pyro_model if pyro_model is None else pyro_model
-    target = factory(batch, bayesian=True, priors=priors)
-    pyro.clear_param_store()
-    pyro.set_rng_seed(seed)
+    batch, target = bayesian_target(model, data, pyro_model, priors, seed)
     start = {name: value.detach() for name, value in target.initial_sites().items()}
     kernel = NUTS(
         target, init_strategy=init_to_value(values=start), max_tree_depth=max_tree_depth,

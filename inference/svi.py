@@ -117,11 +117,7 @@ def fit_svi(
     final_lr = lr / 100 if final_lr is None else final_lr
     if lr <= 0 or final_lr <= 0:
         raise ValueError(f"lr and final_lr must be positive, got {lr} and {final_lr}")
-    batch = model.prepare(data)
-    factory = model.pyro_model if pyro_model is None else pyro_model
-    target = factory(batch, bayesian=True, priors=priors)
-    pyro.clear_param_store()
-    pyro.set_rng_seed(seed)
+    batch, target = bayesian_target(model, data, pyro_model, priors, seed)
     fitted_guide = _make_guide(guide, target, init_scale)
     decay = (final_lr / lr) ** (1.0 / max(steps - 1, 1))
     optimizer = pyro.optim.ClippedAdam({"lr": lr, "lrd": decay})
@@ -146,6 +142,17 @@ def fit_svi(
     with torch.no_grad():
         log_likelihood = float(log_partition(model.potentials(batch)).sum())
     return SVIResult(elbo, log_likelihood, params, samples, fitted_guide, seconds_per_step)
+
+
+def bayesian_target(model: Any, data: Any, pyro_model: Callable[..., PyroModel] | None, priors: Any, seed: int):
+    """``(batch, target)``: ``data`` prepared and the model's Bayesian Pyro model on it, with
+    Pyro's param store cleared and its random state seeded (what SVI and NUTS start from)."""
+    batch = model.prepare(data)
+    factory = model.pyro_model if pyro_model is None else pyro_model
+    target = factory(batch, bayesian=True, priors=priors)
+    pyro.clear_param_store()
+    pyro.set_rng_seed(seed)
+    return batch, target
 
 
 def posterior_predictive_segmentation(
