@@ -373,8 +373,18 @@ def _report_phase_fit(fit) -> None:
 
 
 def _add_jobs(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+    parser.add_argument("--jobs", type=_jobs, default=1, metavar="N",
                         help="processes fitting each K's restarts in parallel (-1: one per CPU; default 1)")
+
+
+def _jobs(text: str) -> int:
+    """``--jobs``: a positive integer or -1."""
+    if text.strip() == "-1":
+        return -1
+    try:
+        return _positive(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or -1, got {text!r}") from None
 
 
 def _svi_fitter() -> Callable | None:
@@ -431,10 +441,9 @@ def run_select(args: argparse.Namespace) -> int:
             demos,
             max(min_phases, max_phases),
             args.criterion,
-            None,
-            args.restarts,
-            args.seed,
-            args.count,
+            restarts=args.restarts,
+            seed=args.seed,
+            count=args.count,
             min_phases=min_phases,
             fit_options={"max_iter": args.max_iter},
             n_jobs=args.jobs,

@@ -145,6 +145,7 @@ def test_turning_a_flag_off_resets_what_needs_it_and_unknown_options_are_refused
         (["--method", "svi"], "--method svi: sticking=True, dynamics_order=2, wrench_min_std=0.2 not supported"),
         (["--dynamics-order", "0"], "argument --dynamics-order: expected an integer from 1 to 32, got '0'"),
         (["--wrench-dof", "-1"], "argument --wrench-dof: expected a finite positive number, or none, got '-1'"),
+        (["--jobs", "0"], "argument --jobs: expected a positive integer or -1, got '0'"),
     ],
 )
 def test_the_command_line_refuses_what_the_configuration_or_a_path_cannot_honour(demo_files, tmp_path, capsys, flags, message):
