@@ -209,9 +209,9 @@ class StudentTWrenchObservation(WrenchObservation):
         min_std: float = 0.0,
     ):
         super().__init__(num_phases, wrench_dim, covariance_floor, dtype, force_scale, torque_scale, min_std)
-        if check_dof(dof) is None:
-            raise ValueError("a Student t needs its degrees of freedom")
         self.dof = check_dof(dof)
+        if self.dof is None:
+            raise ValueError("a Student t needs its degrees of freedom")
 
     def whitened_log_density(self, squares: Tensor) -> Tensor:
         """The standard multivariate t's log density at squared distance ``squares``."""

@@ -39,7 +39,7 @@ def test_draws_are_the_models_parameters_and_the_model_holds_their_mean(sampled)
         assert draws.std(0).max() > 0, f"{key}: the chain did not move"
     exact = float(inference.log_partition(model.potentials(model.prepare(demos))).sum())
     assert result.log_likelihood == exact
-    assert set(result.r_hat) == set(result.effective_sample_size) and result.divergences >= 0
+    assert result.r_hat and set(result.r_hat) == set(result.effective_sample_size)
 
 
 @pytest.mark.slow
