@@ -19,6 +19,7 @@ from .online import OnlineModel, PhaseFilter
 from .queries import filtered, posterior, viterbi
 from .potentials import Filtered, HMMPotentials, Posterior
 from .selection import SelectionResult, select_phases
+from .statespace import StateSpace
 from .regression import (
     linear_gaussian_log_prior,
     padded_weighted_linear_regression,
@@ -48,6 +49,7 @@ __all__ = [
     "Posterior",
     "SVIResult",
     "SelectionResult",
+    "StateSpace",
     "filtered",
     "fit_em",
     "fit_nuts",

@@ -26,12 +26,7 @@ import torch
 from torch import Tensor
 
 from . import messages
-from .potentials import Filtered, HMMPotentials, Posterior
-
-
-def model_min_duration(model: object) -> int:
-    """A model's minimum phase duration: its optional ``min_duration`` attribute, 1 without one."""
-    return check_min_duration(getattr(model, "min_duration", 1))
+from .potentials import HMMPotentials, Posterior
 
 
 def check_min_duration(min_duration: int) -> int:
@@ -39,15 +34,6 @@ def check_min_duration(min_duration: int) -> int:
     if isinstance(min_duration, bool) or int(min_duration) != min_duration or min_duration < 1:
         raise ValueError(f"min_duration must be a positive integer, got {min_duration!r}")
     return int(min_duration)
-
-
-def smooth(potentials: HMMPotentials, min_duration: int = 1, method: str = "auto") -> Posterior:
-    """:func:`inference.forward_backward` (with ``method``) for 1, else :func:`forward_backward`."""
-    if check_min_duration(min_duration) == 1:
-        return messages.forward_backward(potentials, method=method)
-    if method not in ("auto", "kernel", "scan"):
-        raise ValueError(f"method must be 'auto', 'kernel' or 'scan', not {method!r}")
-    return forward_backward(potentials, min_duration)
 
 
 def forward_backward(potentials: HMMPotentials, min_duration: int) -> Posterior:
@@ -81,25 +67,66 @@ def most_likely_path(potentials: HMMPotentials, min_duration: int) -> tuple[Tens
     return torch.where(potentials.mask, paths, torch.full_like(paths, -1)), score.detach()
 
 
-def filtered(potentials: HMMPotentials, min_duration: int) -> Filtered:
-    """Predicted and filtered phase probabilities: the expanded chain's filter, summed over sub-states."""
-    if check_min_duration(min_duration) == 1:
-        return messages.forward_filter(potentials)
-    result = messages.forward_filter(expand(potentials, min_duration))
-    return Filtered(result.log_likelihood, collapse(result.predicted, min_duration), collapse(result.filtered, min_duration), result.mask)
+def composed_forward_backward(potentials: HMMPotentials, substates: int, min_duration: int) -> Posterior:
+    """Exact posteriors over the model's ``K S`` states when phases of S sub-states last at least d steps.
+
+    ``gamma`` is over the states (summed over counters), ``xi`` the expected counts of
+    the free state transitions and ``forced`` those of the forced steps' sub-state moves
+    (:mod:`inference.statespace`). Works on any device and float dtype.
+    """
+    potentials.validate()
+    s, d = substates, check_min_duration(min_duration)
+    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
+    forced = forced_substates(log_transition, s)
+    with torch.enable_grad():
+        leaves = [tensor.requires_grad_() for tensor in (log_likelihood.clone(), log_transition.clone(), forced)]
+        log_z = _composed_recursion(log_initial, leaves[1], leaves[2], leaves[0], mask, s, d, _log_sum)
+        if log_likelihood.shape[1] > 1:
+            gamma, xi, forced_counts = torch.autograd.grad(log_z.sum(), leaves)
+        else:
+            (gamma,) = torch.autograd.grad(log_z.sum(), leaves[:1])
+            xi, forced_counts = torch.zeros_like(log_transition), torch.zeros_like(forced)
+    steps = mask[:, 1:, None, None]
+    return Posterior(log_z.detach(), gamma * mask[..., None], xi * steps, mask, forced_counts * steps[..., None])
 
 
-def expand(potentials: HMMPotentials, min_duration: int) -> HMMPotentials:
-    """The potentials of the exact HMM on ``K * min_duration`` expanded states."""
-    d = check_min_duration(min_duration)
-    early = potentials.log_early_likelihood
-    return HMMPotentials(
-        expand_initial(potentials.log_initial, d),
-        expand_transition(potentials.log_transition, d),
-        expand_likelihood(potentials.log_likelihood, d),
-        potentials.mask,
-        None if early is None else expand_likelihood(early, d),
-    )
+def composed_most_likely_path(potentials: HMMPotentials, substates: int, min_duration: int) -> tuple[Tensor, Tensor]:
+    """Most probable state paths ``(N, T)`` over the model's ``K S`` states (``-1`` on padding) with their log joints."""
+    potentials.validate()
+    s, d = substates, check_min_duration(min_duration)
+    log_initial, log_transition, log_likelihood, mask = (p.detach() for p in potentials[:4])
+    log_likelihood = log_likelihood.clone().requires_grad_()
+    with torch.enable_grad():
+        score = _composed_recursion(log_initial, log_transition, forced_substates(log_transition, s), log_likelihood, mask, s, d, _max)
+        (indicator,) = torch.autograd.grad(score.sum(), [log_likelihood])
+    paths = indicator.argmax(-1)
+    return torch.where(mask, paths, torch.full_like(paths, -1)), score.detach()
+
+
+def _composed_recursion(
+    log_initial: Tensor, free: Tensor, forced: Tensor, log_likelihood: Tensor, mask: Tensor, s: int, d: int, reduce
+) -> Tensor:
+    """``(N,)`` sum or maximum over the exact HMM's paths of (phase, sub-state, counter).
+
+    ``free (N, T - 1, K S, K S)`` are the model's state transitions, ``forced (N, T - 1, K, S, S)``
+    the sub-state moves of a forced step; ``alpha[n, state, c]`` scores being in state
+    ``state`` at counter c after the current step.
+    """
+    num_chains, num_steps, num_states = log_likelihood.shape
+    k = num_states // s
+    same = torch.eye(k, dtype=torch.bool, device=mask.device).repeat_interleave(s, 0).repeat_interleave(s, 1)
+    alpha = log_likelihood.new_full((num_chains, num_states, d), -torch.inf)
+    alpha = torch.cat([(log_initial + log_likelihood[:, 0])[..., None], alpha[..., 1:]], -1)
+    for t in range(1, num_steps):
+        rows = alpha[..., d - 1, None] + free[:, t - 1]  # from the last counter, free
+        enter = reduce(rows.masked_fill(same, -torch.inf), -2)
+        stay = reduce(rows.masked_fill(~same, -torch.inf), -2)
+        counting = alpha[..., : d - 1].unflatten(1, (k, s))  # (N, K, S, d - 1)
+        moved = reduce(counting[:, :, :, None, :] + forced[:, t - 1, ..., None], 2).flatten(1, 2)  # counters 1 .. d - 1
+        top = reduce(torch.stack([moved[..., -1], stay], -1), -1)
+        new = torch.cat([enter[..., None], moved[..., :-1], top[..., None]], -1) + log_likelihood[:, t, :, None]
+        alpha = torch.where(mask[:, t, None, None], new, alpha)
+    return reduce(alpha.flatten(1), -1)
 
 
 def expand_initial(log_initial: Tensor, min_duration: int) -> Tensor:
@@ -116,20 +143,43 @@ def expand_likelihood(log_likelihood: Tensor, min_duration: int) -> Tensor:
     return log_likelihood[..., None].expand(*log_likelihood.shape, min_duration).flatten(-2)
 
 
-def expand_transition(log_transition: Tensor, min_duration: int) -> Tensor:
-    """``(..., K, K)`` log transition rows to the ``(..., K d, K d)`` expanded transitions."""
-    d = min_duration
-    k = log_transition.shape[-1]
+def expand_transition(log_transition: Tensor, min_duration: int, substates: int = 1) -> Tensor:
+    """``(..., K S, K S)`` free state transitions to the ``(..., K S d, K S d)`` exact HMM's
+    (:mod:`inference.statespace`: a forced step draws its sub-state conditioned on staying)."""
+    d, s = min_duration, substates
     if d == 1:
         return log_transition
-    expanded = torch.full((*log_transition.shape[:-2], k, d, k, d), -torch.inf, dtype=log_transition.dtype, device=log_transition.device)
-    phases = torch.arange(k, device=log_transition.device)
-    counters = torch.arange(d - 1, device=log_transition.device)
-    expanded[..., phases[:, None], counters, phases[:, None], counters + 1] = 0.0  # forced progress
-    off_diagonal = ~torch.eye(k, dtype=torch.bool, device=log_transition.device)
-    expanded[..., :, d - 1, :, 0] = log_transition.masked_fill(~off_diagonal, -torch.inf)
-    expanded[..., phases, d - 1, phases, d - 1] = log_transition.diagonal(dim1=-2, dim2=-1)
-    return expanded.reshape(*log_transition.shape[:-2], k * d, k * d)
+    k = log_transition.shape[-1] // s
+    free = log_transition.unflatten(-1, (k, s)).unflatten(-3, (k, s))  # (..., K, S, K, S)
+    same = torch.eye(k, dtype=torch.bool, device=free.device)[:, None, :, None]
+    never = free.new_full((), -torch.inf)
+    if s == 1:  # the phase stays with certainty
+        forced = torch.where(same, free.new_zeros(()), never)
+    else:
+        forced = torch.where(same, free - _stay_normaliser(free)[..., None, None], never)
+    expanded = free.new_full((*free.shape[:-4], k, s, d, k, s, d), -torch.inf)
+    for c in range(d - 1):
+        expanded[..., c, :, :, c + 1] = forced
+    expanded[..., d - 1, :, :, d - 1] = torch.where(same, free, never)
+    expanded[..., d - 1, :, :, 0] = torch.where(same, never, free)
+    return expanded.reshape(*free.shape[:-4], k * s * d, k * s * d)
+
+
+def forced_substates(log_transition: Tensor, substates: int) -> Tensor:
+    """``(..., K, S, S)`` log p(sub-state b | sub-state a, phase k stays) from ``(..., K S, K S)``
+    state transitions: what a step forced to stay in its phase draws (zero for S = 1)."""
+    s = substates
+    k = log_transition.shape[-1] // s
+    free = log_transition.unflatten(-1, (k, s)).unflatten(-3, (k, s))
+    blocks = free.diagonal(dim1=-4, dim2=-2).movedim(-1, -3)  # (..., K, S, S): phase k to itself
+    if s == 1:
+        return torch.zeros_like(blocks)
+    return blocks - _stay_normaliser(free)[..., None]
+
+
+def _stay_normaliser(free: Tensor) -> Tensor:
+    """``(..., K, S)`` log p(phase k stays | k, a) from ``free (..., K, S, K, S)`` (-inf where it cannot)."""
+    return _log_sum(free.diagonal(dim1=-4, dim2=-2).movedim(-1, -3), -1)
 
 
 def collapse(probabilities: Tensor, min_duration: int) -> Tensor:

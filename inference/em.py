@@ -13,9 +13,8 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from .duration import collapse, model_min_duration, smooth
 from .potentials import HMMPotentials, Posterior
-from .substates import model_states_per_phase, phase_posterior
+from .statespace import StateSpace
 from .warnings import ConvergenceWarning, LikelihoodDecreaseWarning
 
 
@@ -28,14 +27,14 @@ class EMModel(Protocol):
     the M-step maximises with, so that ``log_likelihood + log_prior`` never
     decreases.
 
-    A model may also have ``min_duration`` (default 1): its potentials are then those
-    of phases lasting at least that many steps (:mod:`inference.duration`), and
-    ``m_step`` receives phase posteriors whose ``xi`` counts the transition rows' use.
-    Or it may have ``states_per_phase`` (:mod:`inference.substates`): its potentials
-    and the posteriors its ``m_step`` receives are then over its states.
+    ``state_space`` (:class:`inference.StateSpace`) says what the potentials are over:
+    the model's states (phases, or phases times the sub-states of each), and a
+    minimum phase duration that inference adds. ``m_step`` receives posteriors over
+    those states whose ``xi`` counts the free transitions (and ``forced`` the forced
+    steps' sub-state moves, :mod:`inference.statespace`).
     """
 
-    num_states: int
+    state_space: StateSpace
 
     def prepare(self, data: Any) -> Any: ...
 
@@ -193,8 +192,7 @@ def fit_em(
     assert best is not None
     model.load_state_dict(best[1])
     summary = best[2]
-    posterior = smooth(model.potentials(batch), model_min_duration(model), method)
-    posterior = phase_posterior(posterior, model_states_per_phase(model))
+    posterior = model.state_space.posterior(model.potentials(batch), method)
     if not summary["converged"]:
         warnings.warn(
             f"EM did not converge in {max_iter} iterations (best restart {summary['restart']}); "
@@ -227,10 +225,10 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart,
     history: list[float] = []
     events: list[tuple[int, int]] = []
     reseeded_last = False
-    min_duration, states_per_phase = model_min_duration(model), model_states_per_phase(model)
+    space = model.state_space
     for iteration in range(max_iter + 1):
         potentials = model.potentials(batch)
-        posterior = smooth(potentials, min_duration, method)
+        posterior = space.smooth(potentials, method)
         objective = float(posterior.log_likelihood.sum() + model.log_prior())
         num_steps = int(posterior.mask.sum())
         if not torch.isfinite(torch.tensor(objective)):
@@ -254,7 +252,7 @@ def _run_em(model, batch, max_iter, tol, min_phase_weight, method, bar, restart,
             if _falls_behind(history, reference[0], reference[2] * num_steps):
                 return history, None, events
         posterior, dead = reseed_dead_phases(
-            posterior, potentials, min_phase_weight, states_per_phase, frozenset(k for _, k in events)
+            posterior, potentials, min_phase_weight, space.substates, frozenset(k for _, k in events)
         )
         events.extend((iteration, k) for k in dead)
         reseeded_last = bool(dead)
@@ -292,11 +290,12 @@ def reseed_dead_phases(
     there. Phases in ``exclude`` are left alone. Returns the modified posterior and
     the re-seeded phases.
     """
-    weights = collapse(posterior.gamma.sum((0, 1)), states_per_phase)
+    weights = posterior.gamma.sum((0, 1)).unflatten(-1, (-1, states_per_phase)).sum(-1)
     dead = [k for k in (weights < min_phase_weight).nonzero().flatten().tolist() if k not in exclude]
     if not dead:
         return posterior, []
     gamma, xi, mask = posterior.gamma.clone(), posterior.xi.clone(), posterior.mask
+    forced = None if posterior.forced is None else posterior.forced.clone()
     fit = potentials.log_likelihood.amax(-1).masked_fill(~mask, torch.inf)
     width = max(int(4 * min_phase_weight), 10)
     for phase in dead:  # a handful of phases at most, only when one dies
@@ -308,6 +307,8 @@ def reseed_dead_phases(
         gamma[chain, start:stop, phase * states_per_phase] = 1.0
         lo, hi = max(start, 1), min(stop + 1, length)
         xi[chain, lo - 1 : hi - 1] = gamma[chain, lo - 1 : hi - 1, :, None] * gamma[chain, lo:hi, None, :]
+        if forced is not None:  # the stretch's steps are free stays of its first state
+            forced[chain, lo - 1 : hi - 1] = 0.0
         fit[chain, start:stop] = torch.inf
-    return Posterior(posterior.log_likelihood, gamma, xi, mask), dead
+    return Posterior(posterior.log_likelihood, gamma, xi, mask, forced), dead
 

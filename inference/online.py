@@ -7,9 +7,8 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from .duration import collapse, expand_initial, expand_likelihood, expand_transition, model_min_duration
 from .messages import filter_predict, filter_update
-from .substates import model_states_per_phase
+from .statespace import StateSpace
 
 
 @runtime_checkable
@@ -17,17 +16,17 @@ class OnlineModel(Protocol):
     """What :class:`PhaseFilter` needs: the model's potentials for one sample at a time.
 
     An observation is whatever the caller passes to :meth:`PhaseFilter.update`
-    (for the AR-HMM: the state and the wrench of one sample). A model with
-    ``min_duration`` above 1 (:mod:`inference.duration`) is filtered on its expanded
-    states and reported in phases; so is a model with several states per phase
-    (:mod:`inference.substates`), whose online potentials are over its states.
-    A model whose step density depends on more than the previous observation has an
-    ``online_history`` h above 1: it gets the h - 1 observations before ``previous``
-    as ``earlier`` (oldest first), a run's first observation repeated before its
-    start, as the offline model takes the tool at rest before its first sample.
+    (for the AR-HMM: the state and the wrench of one sample). The online potentials
+    are over the model's states (``state_space``, :class:`inference.StateSpace`); the
+    filter runs on the exact HMM (with the counters of a minimum duration) and reports
+    phases. ``online_history`` h is the number of observations a step's density
+    depends on: with h above 1 the model gets the h - 1 observations before
+    ``previous`` as ``earlier`` (oldest first), a run's first observation repeated
+    before its start, as the offline model takes the tool at rest before its first sample.
     """
 
-    num_states: int
+    state_space: StateSpace
+    online_history: int
 
     def online_log_initial(self, observation: Any) -> Tensor: ...
 
@@ -55,9 +54,8 @@ class PhaseFilter:
 
     def __init__(self, model: OnlineModel):
         self.model = model
-        self._min_duration = model_min_duration(model)
-        self._states_per_phase = self._min_duration * model_states_per_phase(model)  # one of them is 1
-        self._history = getattr(model, "online_history", 1)
+        self._space = model.state_space
+        self._history = model.online_history
         self.reset()
 
     def reset(self) -> None:
@@ -71,17 +69,17 @@ class PhaseFilter:
 
     def update(self, *observation: Any) -> Tensor:
         """Take one sample (e.g. ``state, wrench``) and return the predictive ``(K,)`` probabilities."""
-        model, d = self.model, self._min_duration
+        model, space = self.model, self._space
         if self._previous is None:
-            log_predicted = torch.log_softmax(expand_initial(model.online_log_initial(observation), d), -1)
+            log_predicted = torch.log_softmax(space.expand_initial(model.online_log_initial(observation)), -1)
         else:
             earlier = {"earlier": tuple(self._earlier)} if self._history > 1 else {}
-            log_likelihood = expand_likelihood(model.online_log_likelihood(self._previous, observation, **earlier), d)
+            log_likelihood = space.expand_likelihood(model.online_log_likelihood(self._previous, observation, **earlier))
             self._log_filtered, evidence = filter_update(self._log_predicted, log_likelihood)
             self.log_likelihood += float(evidence)
-            log_transition = expand_transition(model.online_log_transition(observation), d)
+            log_transition = space.expand_transition(model.online_log_transition(observation))
             log_predicted = filter_predict(self._log_filtered, log_transition)
-        early = expand_likelihood(model.online_log_early_likelihood(observation), d)
+        early = space.expand_likelihood(model.online_log_early_likelihood(observation))
         self._log_predicted, evidence = filter_update(log_predicted, early)
         self.log_likelihood += float(evidence)
         if self._history > 1:
@@ -96,12 +94,12 @@ class PhaseFilter:
         """``(K,)`` p(rho_t | z_1..z_t): the phase of the step about to happen."""
         if self._log_predicted is None:
             raise RuntimeError("no sample yet: call update() first")
-        return collapse(self._log_predicted.exp(), self._states_per_phase)
+        return self._space.collapse(self._log_predicted.exp())
 
     @property
     def filtered(self) -> Tensor | None:
         """``(K,)`` p(rho_{t-1} | z_1..z_t), or ``None`` before the second sample."""
-        return None if self._log_filtered is None else collapse(self._log_filtered.exp(), self._states_per_phase)
+        return None if self._log_filtered is None else self._space.collapse(self._log_filtered.exp())
 
     @property
     def phase(self) -> int:

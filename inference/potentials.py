@@ -62,14 +62,19 @@ class Posterior(NamedTuple):
     Attributes:
         log_likelihood: ``(N,)`` log marginal likelihood of each chain.
         gamma: ``(N, T, K)`` p(rho_t = j | all observations).
-        xi: ``(N, T-1, K, K)`` p(rho_{t-1} = i, rho_t = j | all observations).
+        xi: ``(N, T-1, K, K)`` p(rho_{t-1} = i, rho_t = j | all observations) (with a minimum
+            duration, the expected counts of the free transitions, :mod:`inference.statespace`).
         mask: ``(N, T)`` valid steps.
+        forced: with sub-states and a minimum duration, ``(N, T-1, P, S, S)`` the expected
+            counts of the sub-state moves of the steps a phase is forced to stay
+            (:mod:`inference.statespace`); None otherwise.
     """
 
     log_likelihood: Tensor
     gamma: Tensor
     xi: Tensor
     mask: Tensor
+    forced: Tensor | None = None
 
     def chain(self, index: int) -> "Posterior":
         """Posterior of chain ``index`` alone, trimmed to its length (no batch dimension)."""
@@ -79,6 +84,7 @@ class Posterior(NamedTuple):
             self.gamma[index, :length],
             self.xi[index, : length - 1],
             self.mask[index, :length],
+            None if self.forced is None else self.forced[index, : length - 1],
         )
 
 

@@ -194,8 +194,6 @@ class ModelConfig:
         for name, option in OPTIONS.items():
             if option.needs and not getattr(self, option.needs) and getattr(self, name) != option.neutral:
                 raise ValueError(f"{name}={getattr(self, name)!r} needs {option.needs}=True")
-        if self.sticking and self.min_duration > 1:
-            raise ValueError("sticking and min_duration > 1 cannot be combined yet; choose one")
 
     def replace(self, **overrides: Any) -> "ModelConfig":
         """A copy with ``overrides``. Turning a flag off also resets the options that need it

@@ -12,8 +12,7 @@ import torch
 from torch import Tensor, nn
 
 import inference
-from inference import HMMPotentials, Posterior
-from inference.substates import phase_posterior
+from inference import HMMPotentials, Posterior, StateSpace
 
 from .batch import DemoBatch, pad_rows
 from .config import OPTIONS, PRESETS, ModelConfig, resolve_config
@@ -154,19 +153,15 @@ class InputDrivenARHMM(nn.Module):
     # -- construction ------------------------------------------------------------------
 
     @property
-    def num_states(self) -> int:
-        """Number of phases (the name inference uses)."""
-        return self.n_phases
-
-    @property
-    def states_per_phase(self) -> int:
-        """HMM states per phase (:mod:`inference.substates`): 3 with ``sticking``, else 1."""
-        return SUBSTATES if self.sticking else 1
+    def state_space(self) -> StateSpace:
+        """The HMM states of the potentials (:class:`inference.StateSpace`): the phases, each
+        with three sub-states with ``sticking``, lasting ``min_duration`` steps at least."""
+        return StateSpace(self.n_phases, SUBSTATES if self.sticking else 1, self.min_duration)
 
     @property
     def num_hmm_states(self) -> int:
-        """States of the HMM the potentials are over: ``n_phases * states_per_phase``."""
-        return self.n_phases * self.states_per_phase
+        """States of the HMM the potentials are over: ``n_phases`` times the sub-states of a phase."""
+        return self.state_space.num_states
 
     @property
     def _num_classes(self) -> int:
@@ -341,8 +336,9 @@ class InputDrivenARHMM(nn.Module):
         if self.sticking:
             k, s = self.n_phases, SUBSTATES
             joint_gamma, joint_xi = gamma.unflatten(-1, (k, s)), xi.unflatten(-1, (k, s)).unflatten(-3, (k, s))
-            self.sticking_state.m_step(data, joint_gamma, joint_xi)
-            phases = phase_posterior(posterior, s)
+            forced = None if posterior.forced is None else posterior.forced.flatten(0, 1).sum(0)  # (K, S, S)
+            self.sticking_state.m_step(data, joint_gamma, joint_xi, forced)
+            phases = self.state_space.phase_posterior(posterior)
             gamma, xi, moving = phases.gamma, phases.xi, joint_gamma[..., MOVING]
         self.dynamics.m_step(data, moving)
         weights = self.sticking_state.class_weights(posterior.gamma) if self.sticking else gamma
@@ -357,6 +353,17 @@ class InputDrivenARHMM(nn.Module):
     def _components(self) -> list[nn.Module]:
         """The emission terms and, with ``sticking``, the sticking sub-state."""
         return [*self.emissions, *([self.sticking_state] if self.sticking else [])]
+
+    def named_components(self) -> list[tuple[str, nn.Module]]:
+        """Every part of the model with its ``state_dict`` prefix: the emission terms
+        (``"emissions.0"`` the dynamics, ...), ``"transitions"`` and, with ``sticking``,
+        ``"sticking_state"``."""
+        self._require_built()
+        named = [(f"emissions.{i}", component) for i, component in enumerate(self.emissions)]
+        named.append(("transitions", self.transitions))
+        if self.sticking:
+            named.append(("sticking_state", self.sticking_state))
+        return named
 
     # -- the inference.OnlineModel protocol ----------------------------------------------
 

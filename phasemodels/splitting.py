@@ -37,9 +37,6 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from inference.duration import model_min_duration, smooth
-from inference.substates import model_states_per_phase, phase_posterior
-
 from .dynamics import LinearGaussianDynamics
 from .sticking import WRENCH_CLASSES
 from .wrench_observation import WrenchObservation
@@ -56,8 +53,7 @@ MIN_STAY_SHARE, MAX_STAY_SHARE = 0.5, 1.0 - 1e-6
 
 def phase_statistics(model: "InputDrivenARHMM", data: "PreparedData") -> tuple[Tensor, Tensor]:
     """``(K,)`` expected steps of every phase and ``(K,)`` expected visits (entries) of it, under ``model``."""
-    posterior = smooth(model.potentials(data), model_min_duration(model), "auto")
-    posterior = phase_posterior(posterior, model_states_per_phase(model))
+    posterior = model.state_space.posterior(model.potentials(data))
     mass = posterior.gamma.sum((0, 1))
     pairs = posterior.xi.sum((0, 1))
     entries = posterior.gamma[:, 0].sum(0) + pairs.sum(0) - pairs.diagonal()

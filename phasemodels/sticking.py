@@ -21,13 +21,14 @@ changes it is drawn from E, moving or sticking. That order makes the phases
 identifiable: if a phase could rest after it moved with a wrench of its own, it
 could pair any slide with a later push (the slide along a wall with the push into
 the next corner), as flexible as two phases. The model is the exact HMM on the 3K
-states (k, z), numbered ``3 k + z``, with
+states (k, z), numbered ``3 k + z`` (an :class:`inference.StateSpace` of three sub-states), with
 
     p(rho_t = j, z_t = b | rho_{t-1} = i, z_{t-1} = a, w_t) = P_ij(w_t) (Q_ab if i == j else E_b).
 
 The sub-state chain costs ``m (m + 1) / 2 + 3`` parameters for the whole model,
 the second wrench class ``w + w (w + 1) / 2`` per phase. The queries of
-:mod:`inference` report phases (``states_per_phase`` 3, see :mod:`inference.substates`).
+:mod:`inference` report phases (see :mod:`inference.statespace`). With a minimum phase
+duration, the steps a phase is forced to stay draw their sub-state from Q alone.
 
 The M-step is exact. Sigma_rest maximises the objective of the sticking and resting
 steps with the inverse-Wishart floor of :mod:`inference.regression`, subject to
@@ -156,8 +157,11 @@ class StickingSubstate(nn.Module):
         log_allowed = torch.zeros(allowed.shape, dtype=self.log_entry.dtype, device=allowed.device)
         return self.joint_log_transition(log_allowed.masked_fill(~allowed, -math.inf)).isfinite()
 
-    def m_step(self, data, gamma: Tensor, xi: Tensor) -> None:
-        """Exact MAP update from ``gamma (N, T, K, 3)`` and ``xi (N, T - 1, K, 3, K, 3)``."""
+    def m_step(self, data, gamma: Tensor, xi: Tensor, forced: Tensor | None = None) -> None:
+        """Exact MAP update from ``gamma (N, T, K, 3)`` and ``xi (N, T - 1, K, 3, K, 3)``, the
+        expected counts of the free transitions, and, with a minimum phase duration,
+        ``forced (K, 3, 3)``, the sub-state moves of the steps a phase was forced to stay
+        (:mod:`inference.statespace`): those draw their sub-state from Q alone."""
         resting = (gamma[..., STICKING] + gamma[..., RESTING]).sum(-1)[data.mask]
         increments = data.increment[data.mask]
         total = resting.sum().clamp_min(torch.finfo(resting.dtype).tiny)
@@ -172,6 +176,8 @@ class StickingSubstate(nn.Module):
         self.scale_tril = torch.linalg.cholesky(0.5 * (covariance + covariance.T))
         moves = xi.flatten(0, 1).sum(0)  # (K, 3, K, 3), a contiguous sum (strided ones are slow)
         stays = moves.diagonal(dim1=0, dim2=2).sum(-1)  # (3, 3) sub-state moves within phases
+        if forced is not None:
+            stays = stays + forced.sum(0)
         pairs = moves.sum(1)  # (K, K, 3): phase i to phase j, entering sub-state b
         entries = gamma[:, 0].sum((0, 1)) + pairs.sum((0, 1)) - torch.einsum("iib->b", pairs)
         self.log_sticking_next = _log_map_probabilities(stays[STICKING, [MOVING, STICKING]])

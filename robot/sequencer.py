@@ -276,7 +276,7 @@ class Sequencer:
         rest_speed: float = 0.005,
         rest_time: float = 0.1,
     ):
-        num_phases = model.num_states
+        num_phases = model.n_phases
         if len(primitives) != num_phases:
             raise ValueError(f"primitives: got {len(primitives)} for a model with {num_phases} phases")
         state_names, wrench_names = tuple(model.state_names or ()), tuple(model.wrench_names or ())
@@ -353,7 +353,7 @@ class Sequencer:
         if implausible:
             self._limit_stop = (Ending.SAFETY, implausible)
             rows = self._rows
-            k = self.model.num_states
+            k = self.model.n_phases
             probabilities = rows["probabilities"][-1] if rows["probabilities"] else np.full(k, 1.0 / k)
             self._log_row(reading, position, wrench, np.zeros(6), self.decider.phase, probabilities)
             return np.zeros(6), implausible
@@ -451,7 +451,7 @@ class Sequencer:
                 ending = self._limit_stop[0]
             else:
                 ending = Ending.ENDED
-        k = self.model.num_states
+        k = self.model.n_phases
         empty = {"position": (0, 3), "orientation": (0, 4), "wrench": (0, 6), "commanded": (0, 6), "probabilities": (0, k)}
         arrays = {key: np.asarray(values) if values else np.zeros(empty.get(key, (0,))) for key, values in self._rows.items()}
         return RunLog(

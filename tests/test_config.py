@@ -67,10 +67,7 @@ def demo_files(tmp_path_factory):
 @pytest.mark.parametrize(("preset", "name"), CASES, ids=[f"{preset}-{name}" for preset, name in CASES])
 def test_every_field_goes_from_its_flag_through_the_file_to_the_loaded_model(demo_files, tmp_path, preset, name):
     base = PRESETS[preset]
-    if name == "min_duration" and base.sticking:  # a rule of the configuration: not combined with sticking
-        changes = {**_changes(name, base), "sticking": False}
-    else:
-        changes = _changes(name, base)
+    changes = _changes(name, base)
     expected = base.replace(**changes)
     assert getattr(expected, name) != getattr(base, name)
     out = tmp_path / "model.safetensors"
@@ -113,7 +110,6 @@ def test_files_written_before_the_configuration_load_with_the_paper_values_they_
     [
         ({"wrench_observation": False, "wrench_dof": 4.0}, "wrench_dof=4.0 needs wrench_observation=True"),
         ({"ordered": False, "min_duration": 3}, "min_duration=3 needs ordered=True"),
-        ({"min_duration": 3}, "sticking and min_duration > 1 cannot be combined"),
         ({"dynamics_order": 0}, "dynamics_order must be an integer from 1 to 32, not 0"),
         ({"mirror": "w"}, "mirror must be one of 'x', 'y', 'z' or None, not 'w'"),
         ({"wrench_min_std": -0.1}, "wrench_min_std must be a finite non-negative number, not -0.1"),
@@ -140,7 +136,7 @@ def test_turning_a_flag_off_resets_what_needs_it_and_unknown_options_are_refused
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
-        (["--min-duration", "3"], "--preset contact: --sticking and --min-duration > 1 cannot be combined"),
+        (["--preset", "paper", "--min-duration", "3"], "--min-duration=3 needs --ordered=True"),
         (["--no-wrench-observation", "--wrench-dof", "4"], "--wrench-dof=4.0 needs --wrench-observation=True"),
         (["--method", "svi"], "--method svi: sticking=True, dynamics_order=2, wrench_min_std=0.2 not supported"),
         (["--dynamics-order", "0"], "argument --dynamics-order: expected an integer from 1 to 32, got '0'"),

@@ -97,9 +97,9 @@ def _model(options: dict, demos) -> pm.InputDrivenARHMM:
 
 def test_the_cases_cover_every_allowed_combination():
     # The wrench term: off, a Gaussian or a Student t (3); the mirror (2); the dynamics order (2);
-    # ordering, minimum duration and sticking: unordered with or without sticking, ordered with
-    # or without sticking, ordered with a minimum duration (5, sticking excludes the duration).
-    assert len(CASES) == 3 * 2 * 2 * 5 == len({tuple(case.items()) for case in CASES})
+    # ordering, minimum duration and sticking: unordered with or without sticking (2), ordered
+    # with or without a minimum duration, with or without sticking (4).
+    assert len(CASES) == 3 * 2 * 2 * 6 == len({tuple(case.items()) for case in CASES})
     assert all(isinstance(PRESETS["paper"].replace(**case), ModelConfig) for case in CASES)
 
 
@@ -119,26 +119,42 @@ def test_fast_filter_equals_the_torch_filter(options, demos, models):
     assert abs(fast.log_likelihood - reference.log_likelihood) <= 1e-10 * abs(reference.log_likelihood)
 
 
-@pytest.mark.parametrize("options", [case for case in CASES if case["min_duration"] == 1], ids=[i for i, c in zip(IDS, CASES) if c["min_duration"] == 1])
+@pytest.mark.parametrize("options", CASES, ids=IDS)
 def test_smoother_equals_enumeration_over_the_hmm_states(options, demos, models):
-    """A 5-sample chain: (2 phases x 3 sub-states)^4 paths at most, scored from the model's own potentials."""
+    """A 5-sample chain: (2 phases x 3 sub-states)^4 paths at most, scored from the model's own potentials.
+
+    With a minimum duration d, a phase entered runs d steps at least, its forced steps
+    drawing the sub-state from the transition conditioned on staying (inference.statespace).
+    """
     model = models(options)
     demo = pm.Demonstration(demos[0].time[:5], demos[0].state[:5], demos[0].wrench[:5], name="short")
     potentials = model.potentials(model.prepare([demo]))
     log_initial, log_transition = potentials.log_initial[0].numpy(), potentials.log_transition[0].numpy()
     log_likelihood = potentials.log_likelihood[0].numpy()
 
+    s, d = model.state_space.substates, model.min_duration
+
     def log_joint(path):
-        total = log_initial[path[0]] + log_likelihood[0, path[0]]
+        total, run = log_initial[path[0]] + log_likelihood[0, path[0]], 1
         for t in range(1, len(path)):
-            total += log_transition[t - 1, path[t - 1], path[t]] + log_likelihood[t, path[t]]
+            i, j = path[t - 1], path[t]
+            if run < d:  # forced to stay
+                if i // s != j // s:
+                    return -np.inf
+                block = log_transition[t - 1, i, (i // s) * s : (i // s + 1) * s]
+                total += block[j % s] - np.logaddexp.reduce(block) if s > 1 else 0.0
+                run += 1
+            else:
+                total += log_transition[t - 1, i, j]
+                run = run + 1 if i // s == j // s else 1
+            total += log_likelihood[t, j]
         return total
 
     enumeration = enumerate_paths(log_joint, model.num_hmm_states, demo.num_samples - 1)
     posterior = inference.posterior(model, demo)
     # Float64 sums of a few densities of order 10 nats: round-off far below these tolerances.
     assert abs(float(posterior.log_likelihood) - enumeration.log_z) < 1e-9 * abs(enumeration.log_z)
-    gamma = enumeration.gamma(model.num_hmm_states).reshape(-1, model.n_phases, model.states_per_phase).sum(-1)
+    gamma = enumeration.gamma(model.num_hmm_states).reshape(-1, model.n_phases, s).sum(-1)
     np.testing.assert_allclose(posterior.gamma.reshape(-1, model.n_phases).numpy(), gamma, atol=1e-9)
 
 

@@ -9,7 +9,7 @@ import torch
 
 import inference
 from inference.kernels import log_forward_backward
-from inference.substates import phase_posterior
+from inference.statespace import StateSpace
 from phasemodels.sticking import StickingSubstate
 from phasemodels.wrench_observation import WrenchObservation
 
@@ -52,12 +52,13 @@ def test_log_space_kernel_marks_a_chain_without_a_possible_path():
 
 
 def test_phase_posterior_sums_the_sub_state_blocks():
-    posterior = inference.forward_backward(sticking_potentials(), method="kernel")
-    phases = phase_posterior(posterior, 3)
+    potentials = sticking_potentials()
+    posterior = inference.forward_backward(potentials, method="kernel")
+    phases = StateSpace(potentials.log_likelihood.shape[-1] // 3, 3).phase_posterior(posterior)
     direct = posterior.xi.unflatten(-1, (-1, 3)).sum(-1).unflatten(-2, (-1, 3)).sum(-2)
     torch.testing.assert_close(phases.xi, direct, rtol=1e-14, atol=1e-15)
     torch.testing.assert_close(phases.gamma, posterior.gamma.unflatten(-1, (-1, 3)).sum(-1))
-    assert phase_posterior(posterior, 1) is posterior
+    assert StateSpace(potentials.log_likelihood.shape[-1]).phase_posterior(posterior) is posterior
 
 
 def test_joint_log_transition_is_the_phase_entry_plus_the_sub_state_pattern():

@@ -120,7 +120,8 @@ def test_structured_smoother_equals_the_generic_one_on_the_expanded_chain():
         torch.arange(23)[None] < torch.tensor(lengths)[:, None],
     )
     fast = duration.forward_backward(potentials, d)
-    generic = inference.forward_backward(duration.expand(potentials, d))
+    expanded = inference.StateSpace(k, 1, d).expand(potentials)
+    generic = inference.forward_backward(expanded)
     # Both exact in float64 over 23 steps: agreement to round-off.
     np.testing.assert_allclose(fast.log_likelihood.numpy(), generic.log_likelihood.numpy(), rtol=1e-12)
     np.testing.assert_allclose(fast.gamma.numpy(), duration.collapse(generic.gamma, d).numpy(), atol=1e-10)
@@ -129,7 +130,7 @@ def test_structured_smoother_equals_the_generic_one_on_the_expanded_chain():
     rows[..., range(k), range(k)] = expanded_xi[:, :, range(k), range(k), d - 1]
     np.testing.assert_allclose(fast.xi.numpy(), rows.numpy(), atol=1e-10)
     paths, log_joint = duration.most_likely_path(potentials, d)
-    expanded_paths, expanded_joint = inference.most_likely_path(duration.expand(potentials, d))
+    expanded_paths, expanded_joint = inference.most_likely_path(expanded)
     np.testing.assert_array_equal(paths.numpy(), torch.where(expanded_paths >= 0, expanded_paths // d, -1).numpy())
     np.testing.assert_allclose(log_joint.numpy(), expanded_joint.numpy(), rtol=1e-12)
 
@@ -205,7 +206,7 @@ def test_em_never_decreases_and_reseeding_counts_phases():
     model = pm.InputDrivenARHMM(3, min_duration=8, **OPTIONS, preset="paper")
     result = inference.fit_em(model, demos, restarts=1, seed=0, max_iter=15, tol=1e-3)
     history = np.array(result.history)
-    assert result.posterior.gamma.shape[-1] == 3 and model.num_states == 3
+    assert result.posterior.gamma.shape[-1] == 3 and model.n_phases == 3
     if not result.reseeded:
         assert (np.diff(history) > -1e-9 * (np.abs(history[1:]) + result.num_steps)).all()
     np.testing.assert_allclose(result.posterior.gamma.sum(-1)[result.posterior.mask].numpy(), 1.0, atol=1e-12)

@@ -188,8 +188,6 @@ def test_model_file_round_trip_and_select(tmp_path, sticking_model):
 
 
 def test_options_are_checked(sticking_model):
-    with pytest.raises(ValueError, match="min_duration"):
-        pm.InputDrivenARHMM(2, ordered=True, sticking=True, min_duration=3, preset="paper")
     with pytest.raises(ValueError, match="sticking"):
         pm.InputDrivenARHMM(2, sticking="yes", preset="paper")
     model, demos = sticking_model
