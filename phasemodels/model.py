@@ -28,7 +28,8 @@ from .sticking import (
     slow_steps,
     without_sliding_friction,
 )
-from .symmetry import flip_mask, mirror_signs, reflect
+from .steps import StepTransform
+from .symmetry import flip_mask
 from .transitions import LogTransitionCache, SoftmaxTransitions
 from .wrench_observation import StudentTWrenchObservation, WrenchObservation, contact_coordinates
 
@@ -229,19 +230,18 @@ class InputDrivenARHMM(nn.Module):
             )
         return self._step_tensors(batch, batch.state, batch.wrench, batch.goal)
 
+    @property
+    def step_transform(self) -> StepTransform:
+        """How samples become steps: the lags of the dynamics and the mirror (:mod:`phasemodels.steps`)."""
+        if self.mirror is None:
+            return StepTransform(self.dynamics_order - 1)
+        return StepTransform(self.dynamics_order - 1, self.mirror_axis, self.state_flips, self.wrench_flips)
+
     def _step_tensors(self, batch, state: Tensor, wrench: Tensor, goal: Tensor) -> PreparedData:
         """Per-step tensors of samples ``state (N, L, m)``, ``wrench (N, L, w)``, mirrored if asked."""
-        current, following, force = state[:, :-1], state[:, 1:], wrench[:, :-1]
-        lags = _lagged_increments(state, self.dynamics_order - 1)
-        if self.mirror is not None:  # step t's reflection, from s_t, applies to all its vectors
-            signs = mirror_signs(current, goal, self.mirror_axis)
-            offset = goal[:, None, :]
-            following = offset + reflect(following - offset, signs, self.state_flips)
-            current = offset + reflect(current - offset, signs, self.state_flips)
-            force = reflect(force, signs, self.wrench_flips)
-            lags = reflect(lags.unflatten(-1, (-1, state.shape[-1])), signs[..., None], self.state_flips).flatten(-2)
-        features = self.features(current, force, goal)
-        return PreparedData(batch, current, force, following - current, features, lags)
+        steps = self.step_transform.steps(state, wrench, goal)
+        features = self.features(steps.state, steps.wrench, goal)
+        return PreparedData(batch, steps.state, steps.wrench, steps.increment, features, steps.lags)
 
     def initialize(self, data: PreparedData, generator: torch.Generator) -> None:
         """Scale the priors to the data, then an M-step from k-means labels of velocity and wrench.
@@ -475,7 +475,7 @@ class InputDrivenARHMM(nn.Module):
         phases = torch.zeros(num, longest, dtype=torch.long)
         run = torch.zeros(num, dtype=torch.long)  # steps the current phase has lasted
         substate = torch.zeros(num, dtype=torch.long)  # with sticking: moving, sticking or resting
-        scale_tril = self.dynamics.scale_tril
+        scale_tril, transform = self.dynamics.scale_tril, self.step_transform
         rows = torch.arange(num)
         for t in range(longest - 1):
             # The samples step t depends on (the first repeated before the start), and a copy of
@@ -501,10 +501,7 @@ class InputDrivenARHMM(nn.Module):
                 substate = torch.multinomial(log_probs.exp(), 1, generator=generator).squeeze(-1)
                 rest = (stick.scale_tril @ noise).squeeze(-1)
                 increment = torch.where(substate[:, None] == MOVING, increment, rest)
-            if self.mirror is not None:  # the reflection is its own inverse
-                signs = mirror_signs(state[:, t : t + 1], goal_t, self.mirror_axis)
-                increment = reflect(increment[:, None], signs, self.state_flips)[:, 0]
-            state[:, t + 1] = state[:, t] + increment
+            state[:, t + 1] = state[:, t] + transform.restore(increment, state[:, t], goal_t)
         phases[:, -1] = phases[:, -2]
         demos = []
         for n, length in enumerate(lengths):
@@ -559,16 +556,6 @@ def _shared_orientation_reference(demos: Sequence[Demonstration]) -> np.ndarray 
     if references[0] is None or any(r is None or not np.array_equal(r, references[0]) for r in references):
         return None
     return np.asarray(references[0], dtype=np.float64).copy()
-
-
-def _lagged_increments(state: Tensor, count: int) -> Tensor:
-    """``(N, L - 1, count m)``: for step t of ``state (N, L, m)`` the increments s_{t-j+1} - s_{t-j},
-    j = 1..count, zero before the first sample (the tool taken at rest)."""
-    increments = state[:, 1:] - state[:, :-1]
-    num, num_steps, dim = increments.shape
-    padded = torch.cat([increments.new_zeros(num, count, dim), increments], 1)  # padded[count + t] = increment t
-    lagged = [padded[:, count - j : count - j + num_steps] for j in range(1, count + 1)]
-    return torch.cat(lagged, -1) if lagged else increments.new_zeros(num, num_steps, 0)
 
 
 def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.dtype, allowed: Tensor) -> Posterior:

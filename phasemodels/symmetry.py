@@ -32,15 +32,3 @@ def flip_mask(names: Sequence[str], axis: str) -> Tensor:
             raise ValueError(f"cannot mirror column {name!r}: mirroring needs x/y/z, rx/ry/rz, fx/fy/fz, tx/ty/tz columns")
         flips.append((letter == axis) if prefix in _VECTOR_PREFIX else (letter != axis))
     return torch.tensor(flips, dtype=torch.bool)
-
-
-def mirror_signs(state: Tensor, goal: Tensor, axis_index: int) -> Tensor:
-    """``(..., T)`` +1 where the sample lies on the reference side (``x <= goal_x``), else -1."""
-    side = goal[..., None, axis_index] - state[..., axis_index]
-    return torch.where(side >= 0, torch.ones_like(side), -torch.ones_like(side))
-
-
-def reflect(values: Tensor, signs: Tensor, flips: Tensor) -> Tensor:
-    """Multiply the flipped components of ``values (..., T, d)`` by ``signs (..., T)``."""
-    factor = torch.where(flips.to(values.device), signs[..., None], torch.ones_like(signs[..., None]))
-    return values * factor
