@@ -562,5 +562,10 @@ def _hard_posterior(labels: Tensor, mask: Tensor, num_states: int, dtype: torch.
     """One-hot gamma and xi from hard labels of the valid steps (disallowed moves dropped)."""
     gamma = torch.zeros(*mask.shape, num_states, dtype=dtype, device=mask.device)
     gamma[mask] = nn.functional.one_hot(labels, num_states).to(gamma.dtype)
-    xi = gamma[:, :-1, :, None] * gamma[:, 1:, None, :] * allowed
+    padded = torch.zeros(mask.shape, dtype=labels.dtype, device=mask.device)
+    padded[mask] = labels
+    chains, steps = mask[:, 1:].nonzero(as_tuple=True)  # pairs of valid steps (the mask is a prefix)
+    before, after = padded[chains, steps], padded[chains, steps + 1]
+    xi = gamma.new_zeros(mask.shape[0], max(mask.shape[1] - 1, 0), num_states, num_states)
+    xi[chains, steps, before, after] = allowed[before, after].to(dtype)
     return Posterior(torch.zeros(mask.shape[0], dtype=gamma.dtype), gamma, xi, mask)
