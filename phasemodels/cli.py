@@ -52,31 +52,120 @@ def _add_bag_topics(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wrench-topic", help="WrenchStamped topic, for ROS bags")
 
 
-def _load_demos(paths: Sequence[str], args: argparse.Namespace, orientation_reference=None) -> list:
-    """Demonstrations from CSV/Parquet files, or from ROS bags when topics are given, with one rotation
-    chart: relative to ``orientation_reference`` (a model's), else to the first file's first orientation."""
-    from phasemodels.io import DemonstrationFileError, load_demonstrations
+def _add_recording_arguments(parser: argparse.ArgumentParser) -> None:
+    """The conventions of the demonstration files (docs/files.md), and the ROS bag topics."""
+    group = parser.add_argument_group("recordings", "how the demonstration files are written (docs/files.md)")
+    group.add_argument("--quaternion", metavar="{xyzw,wxyz}",
+                       help="what the columns qx, qy, qz, qw hold, in that order: xyzw their components as named, "
+                            "scalar last (the default); wxyz a scalar-first quaternion written under those names "
+                            "(qx holds the scalar)")
+    group.add_argument("--wrench-sign", metavar="{environment,tool}", default="environment",
+                       help="environment: the wrench is what the environment exerts on the tool (the default; "
+                            "pressing down on a table reads fz > 0); tool: what the tool exerts on the environment, "
+                            "negated (forces and torques) when read")
+    group.add_argument("--columns", action="append", metavar="FILE_NAME=NAME,...",
+                       help="rename file columns onto the contract's names (time, x, y, z, qx, qy, qz, qw, fx, fy, "
+                            "fz, tx, ty, tz, phase), e.g. 'Force X=fx,Force Y=fy'; may be repeated")
+    _add_bag_topics(parser)
 
+
+def _file_conventions(args: argparse.Namespace):
+    """The :class:`~phasemodels.conventions.FileConventions` of ``--quaternion``, ``--wrench-sign`` and ``--columns``.
+
+    A bad value is a :class:`UsageError` naming the flag.
+    """
+    from phasemodels.conventions import QUATERNION_ORDERS, WRENCH_SIGNS, FileConventions, parse_column_map
+
+    quaternion = args.quaternion or QUATERNION_ORDERS[0]
+    for flag, value, accepted in (("--quaternion", quaternion, QUATERNION_ORDERS), ("--wrench-sign", args.wrench_sign, WRENCH_SIGNS)):
+        if value not in accepted:
+            raise UsageError(f"{flag} {value!r}: expected one of {', '.join(accepted)}")
+    columns = {}
+    if args.columns:
+        text = ",".join(args.columns)
+        try:
+            columns = parse_column_map(text)
+        except ValueError as error:
+            raise UsageError(f"--columns {text!r}: {error}") from None
+    return FileConventions(quaternion=quaternion, wrench_sign=args.wrench_sign, columns=columns)
+
+
+def _sample_period(args: argparse.Namespace) -> float | None:
+    """The period of ``--rate HZ`` (None when not given); a bad value is a :class:`UsageError`."""
+    if args.rate is None:
+        return None
+    try:
+        return 1.0 / positive_number(args.rate)
+    except argparse.ArgumentTypeError as error:
+        raise UsageError(f"--rate: {error} (samples per second)") from None
+
+
+def _load_demos(
+    paths: Sequence[str], args: argparse.Namespace, model=None, sample_period: float | None = None
+) -> tuple[list, list]:
+    """Demonstrations as the model sees them, and the :class:`~phasemodels.resampling.Resampling` of each
+    resampled one.
+
+    Read from CSV/Parquet files, or from ROS bags when topics are given, in the conventions of
+    ``--quaternion``, ``--wrench-sign`` and ``--columns``; with one rotation chart, relative to
+    ``model``'s orientation reference, else to the first file's first orientation; checked
+    against ``model``'s columns (``args.model`` its file); then put onto one regular
+    ``sample_period`` (by default the first file's average step), each file resampled onto it a note on stderr.
+    """
+    from phasemodels.io import DemonstrationFileError, conform_wrench, load_demonstrations
+    from phasemodels.resampling import recorded_period, regularise
+
+    conventions = _file_conventions(args)
+    reference = None if model is None else model.orientation_reference
     if args.pose_topic or args.wrench_topic:
         if not (args.pose_topic and args.wrench_topic):
             raise UsageError("ROS bags need both --pose-topic and --wrench-topic")
+        given = [flag for flag, value in (("--quaternion", args.quaternion), ("--columns", args.columns)) if value]
+        if given:
+            raise UsageError(f"{' and '.join(given)}: for CSV and Parquet files; a ROS bag's messages name their fields")
         from phasemodels.rosbag import load_rosbag
 
-        demos = [load_rosbag(paths[0], args.pose_topic, args.wrench_topic, orientation_reference)]
+        demos = [load_rosbag(paths[0], args.pose_topic, args.wrench_topic, reference)]
         reference = demos[0].orientation_reference  # one chart for all bags, as for files
         demos += [load_rosbag(path, args.pose_topic, args.wrench_topic, reference) for path in paths[1:]]
-        return demos
-    for path in paths:
-        if Path(path).suffix.lower() in BAG_SUFFIXES or Path(path).is_dir():
-            raise DemonstrationFileError(path, "looks like a ROS bag; give --pose-topic and --wrench-topic")
-    return load_demonstrations(list(paths), orientation_reference)
+        demos = conform_wrench(demos, conventions)
+    else:
+        for path in paths:
+            if Path(path).suffix.lower() in BAG_SUFFIXES or Path(path).is_dir():
+                raise DemonstrationFileError(path, "looks like a ROS bag; give --pose-topic and --wrench-topic")
+        demos = load_demonstrations(list(paths), reference, conventions=conventions)
+    if model is not None:  # before any note, so that a file the model cannot read is one line
+        _check_model_columns(model, args.model, demos)
+    resampled = []
+
+    def note(resampling) -> None:
+        resampled.append(resampling)
+        print(f"phasemodels {args.command}: note: {resampling}", file=sys.stderr, flush=True)
+
+    return regularise(demos, sample_period or recorded_period(demos[0].time), note), resampled
+
+
+def _check_model_columns(model, model_path: str, demos: Sequence) -> None:
+    """Refuse a demonstration whose state and wrench columns are not those ``model`` was fitted on."""
+    from phasemodels.io import DemonstrationFileError
+
+    expected = (*model.state_names, *model.wrench_names)
+    for demo in demos:
+        found = (*demo.state_names, *demo.wrench_names)
+        if found != expected:
+            raise DemonstrationFileError(
+                demo.name,
+                f"the model {model_path} was fitted on {', '.join(expected)}, the file gives {', '.join(found)}",
+                column=[name for name in found if name not in expected] + [name for name in expected if name not in found],
+            )
 
 
 def _load_fittable_demos(paths: Sequence[str], args: argparse.Namespace) -> list:
-    """:func:`_load_demos`, refusing numbers a fit cannot standardise (:func:`phasemodels.io.check_magnitudes`)."""
+    """:func:`_load_demos` at ``--rate``, refusing numbers a fit cannot standardise
+    (:func:`phasemodels.io.check_magnitudes`)."""
     from phasemodels.io import check_magnitudes
 
-    demos = _load_demos(paths, args)
+    demos, _ = _load_demos(paths, args, sample_period=_sample_period(args))
     check_magnitudes(demos)
     return demos
 
@@ -249,7 +338,14 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-primitives", action="store_true", help="do not learn impedance primitives into the model file")
     parser.add_argument("--out", required=True, metavar="MODEL", help="model file to write (.safetensors)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
-    _add_bag_topics(parser)
+    _add_recording_arguments(parser)
+    _add_rate(parser)
+
+
+def _add_rate(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rate", metavar="HZ",
+                        help="the rate to fit at, in samples per second (default: the first file's); a file at another "
+                             "rate or with irregular time stamps is resampled onto it, with a note on stderr")
 
 
 def _model_option_arguments(parser: argparse.ArgumentParser) -> None:
@@ -360,7 +456,7 @@ def run_fit(args: argparse.Namespace) -> int:
                            log_likelihood_per_step=float(svi.log_likelihood) / summary["num_steps"], svi_steps=len(svi.elbo))
         summary["demonstrations"] = [demo.name for demo in demos]
         extras = None if args.no_primitives else _lazy("robot.commands", "attach_primitives")(model, demos)
-    save_model(model, out, summary, extras=extras, overwrite=args.force)
+    save_model(model, out, summary, extras=extras, overwrite=args.force, sample_period=demos[0].sample_period)
     print(f"fitted {n_phases} phases: log-likelihood {summary['log_likelihood']:.6g}; saved {out}")
     return 0
 
@@ -418,7 +514,8 @@ def _select_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="replace an existing --plot")
     _add_jobs(parser)
     _model_option_arguments(parser)
-    _add_bag_topics(parser)
+    _add_recording_arguments(parser)
+    _add_rate(parser)
 
 
 def run_select(args: argparse.Namespace) -> int:
@@ -464,23 +561,57 @@ def _segment_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="MODEL", help="model file written by 'phasemodels fit'")
     parser.add_argument("demo", metavar="DEMO", help="demonstration file")
     parser.add_argument("--out", metavar="LABELS.csv", help="CSV to write (default: standard output)")
-    parser.add_argument("--force", action="store_true", help="replace an existing --out")
-    _add_bag_topics(parser)
+    parser.add_argument("--keep-rate", action="store_true",
+                        help="one row per sample of the file, at its own time stamps, each with the labels of the "
+                             "last model-rate sample at or before it (default: the rows of the model's rate, onto "
+                             "which a file at another rate or with irregular time stamps is resampled)")
+    parser.add_argument("--plot", metavar="FIGURE",
+                        help="also draw the recording with its phases shaded and the smoothed and filtered phase "
+                             "probabilities beneath (png, pdf, svg, ...)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out or --plot")
+    _add_recording_arguments(parser)
 
 
 def run_segment(args: argparse.Namespace) -> int:
-    """Write the phase posteriors, Viterbi path and online phase of one demonstration."""
+    """Write the phase posteriors, Viterbi path and online phase of one demonstration (and plot them)."""
     from phasemodels.modelfile import load_model
 
-    out = check_output(args.out, args.force, [args.model, args.demo]) if args.out else None
-    model, _ = load_model(args.model)
-    (demo,) = _load_demos([args.demo], args, model.orientation_reference)  # measured as the fit measured its files
+    inputs = [args.model, args.demo]
+    out = check_output(args.out, args.force, inputs) if args.out else None
+    plot = check_output(args.plot, args.force, inputs) if args.plot else None
+    if plot is not None:
+        _check_figure_format(plot)
+        if out is not None and plot.resolve() == out.resolve():
+            raise UsageError(f"--plot {plot}: is also --out; give the figure another name")
+    model, header = load_model(args.model)
+    # Measured as the fit measured its files: the model's orientation chart, at the model's rate.
+    (demo,), resampled = _load_demos([args.demo], args, model, header.sample_period)
     table = segmentation_table(model, demo)
+    figure = None
+    if plot is not None:
+        from phasemodels.segment_plot import plot_segmentation
+
+        figure = plot_segmentation(model, demo, table, title=f"{demo.name} segmented by {args.model}")
+    if args.keep_rate and resampled:
+        table = _at_times(table, resampled[0].source_time)
     if out is None:
         table.to_csv(sys.stdout, index=False)
     else:
         write_atomically(out, lambda temporary: table.to_csv(temporary, index=False), overwrite=args.force)
+    if figure is not None:
+        save_figure(figure, plot, overwrite=args.force)
     return 0
+
+
+def _at_times(table, times):
+    """The rows of ``table`` (a segmentation, its ``time`` increasing from ``times[0]``) in force at
+    ``times``: at each, the last row at or before it, with the ``time`` column ``times``."""
+    import numpy as np
+
+    rows = np.searchsorted(table["time"].to_numpy(), times, side="right") - 1
+    held = table.iloc[rows].reset_index(drop=True)
+    held["time"] = times
+    return held
 
 
 # -- simulate -----------------------------------------------------------------------------

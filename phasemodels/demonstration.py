@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+TIME_NAME = "time"
+PHASE_NAME = "phase"
 POSITION_NAMES = ("x", "y", "z")
 ROTATION_NAMES = ("rx", "ry", "rz")
 QUATERNION_NAMES = ("qx", "qy", "qz", "qw")

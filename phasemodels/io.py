@@ -13,16 +13,22 @@ column                 meaning                                 required
 ``phase``              integer ground truth                    no
 =====================  ======================================  =====================
 
-Other columns are ignored. A demonstration's state is ``x, y, z`` followed, when the
-file has quaternions, by the rotation-vector chart ``rx, ry, rz`` of
+Other columns are ignored. A :class:`~phasemodels.conventions.FileConventions` renames
+columns onto these names, says which order the quaternion columns hold and whether
+the wrench is the tool's on the environment (negated on reading). A demonstration's
+state is ``x, y, z`` followed, when the file has quaternions, by the rotation-vector chart ``rx, ry, rz`` of
 :mod:`phasemodels.orientation`; its wrench is ``fx, fy, fz`` (then ``tx, ty, tz``).
 
 Every problem with a file raises one :class:`DemonstrationFileError` that starts with
-the file's path and names the column and row.
+the file's path and names the column and row. Loading warns
+(:class:`~phasemodels.force_sign.ForceSignWarning`) for a demonstration whose force
+looks inverted. Time stamps are kept as recorded;
+:func:`phasemodels.resampling.regularise` puts demonstrations onto one rate.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -31,17 +37,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from phasemodels.conventions import CONTRACT_NAMES, FileConventions
 from phasemodels.exceptions import DemonstrationFileError
 from phasemodels.files import write_atomically
 from phasemodels.demonstration import (
     FORCE_NAMES,
     MIN_SAMPLES,
+    PHASE_NAME,
     POSITION_NAMES,
     QUATERNION_NAMES,
     ROTATION_NAMES,
+    TIME_NAME,
     TORQUE_NAMES,
     Demonstration,
 )
+from phasemodels.force_sign import check_force_sign
 from phasemodels.orientation import (
     QUATERNION_NORM_TOLERANCE,
     as_orientation_reference,
@@ -52,6 +62,7 @@ from phasemodels.orientation import (
 __all__ = [
     "DemonstrationFileError",
     "check_magnitudes",
+    "conform_wrench",
     "load_demonstration",
     "load_demonstrations",
     "save_demonstration",
@@ -59,8 +70,6 @@ __all__ = [
 ]
 
 FORMATS = (".csv", ".parquet")
-TIME_NAME = "time"
-PHASE_NAME = "phase"
 REQUIRED_NAMES = (TIME_NAME, *POSITION_NAMES, *FORCE_NAMES)
 # A column's spread must lie within these bounds for fitting (check_magnitudes): its
 # square, and sums of squares over millions of steps, stay finite and keep float64's
@@ -73,7 +82,10 @@ MIN_RELATIVE_SPREAD = 1e-12
 
 
 def load_demonstration(
-    path: str | os.PathLike, orientation_reference: np.ndarray | None = None
+    path: str | os.PathLike,
+    orientation_reference: np.ndarray | None = None,
+    *,
+    conventions: FileConventions | None = None,
 ) -> Demonstration:
     """Read one demonstration from a ``.csv`` or ``.parquet`` file.
 
@@ -82,33 +94,48 @@ def load_demonstration(
         orientation_reference: ``(4,)`` quaternion (scalar last) the rotation chart is
             relative to; by default the file's first quaternion. Ignored for files
             without quaternion columns.
+        conventions: the file's column map, quaternion order and wrench sign (by
+            default the contract's).
 
     Raises:
         DemonstrationFileError: for any problem with the file.
+
+    Warns:
+        ForceSignWarning: the force looks inverted (:mod:`phasemodels.force_sign`).
     """
-    return load_demonstrations([path], orientation_reference)[0]
+    return load_demonstrations([path], orientation_reference, conventions=conventions)[0]
 
 
 def load_demonstrations(
-    paths: Sequence[str | os.PathLike], orientation_reference: np.ndarray | None = None
+    paths: Sequence[str | os.PathLike],
+    orientation_reference: np.ndarray | None = None,
+    *,
+    conventions: FileConventions | None = None,
 ) -> list[Demonstration]:
     """Read several demonstrations that share one state and wrench layout.
 
     The rotation chart of every file is relative to the same reference:
     ``orientation_reference`` when given, else the first quaternion of the first
-    file, so charts of different files are comparable.
+    file, so charts of different files are comparable. ``conventions`` (by default
+    the contract's) renames columns, orders the quaternion columns and signs the
+    wrench of every file (:mod:`phasemodels.conventions`).
 
     Raises:
         DemonstrationFileError: for any problem with a file, including a file whose
             columns (orientation, torque) differ from the first file's.
         ValueError: for an empty ``paths`` or a bad ``orientation_reference``.
+
+    Warns:
+        ForceSignWarning: for each demonstration whose force looks inverted
+            (:mod:`phasemodels.force_sign`).
     """
     if isinstance(paths, (str, os.PathLike)):
         raise ValueError("paths must be a sequence of paths, not a single path")
     if len(paths) == 0:
         raise ValueError("paths is empty: give at least one demonstration file")
     reference = None if orientation_reference is None else as_orientation_reference(orientation_reference)
-    tables = [_read_contract_table(Path(path)) for path in paths]
+    conventions = conventions or FileConventions()
+    tables = [_read_contract_table(Path(path), conventions) for path in paths]
     first_path, first = Path(paths[0]), tables[0]
     for path, table in zip(paths[1:], tables[1:]):
         for label, names in (("quaternion", QUATERNION_NAMES), ("torque", TORQUE_NAMES)):
@@ -122,7 +149,22 @@ def load_demonstrations(
                 )
     if reference is None and QUATERNION_NAMES[0] in first:
         reference = _first_quaternion(first)
-    return [_demonstration(Path(path), table, reference) for path, table in zip(paths, tables)]
+    return conform_wrench([_demonstration(Path(path), table, reference) for path, table in zip(paths, tables)], conventions)
+
+
+def conform_wrench(demos: Sequence[Demonstration], conventions: FileConventions) -> list[Demonstration]:
+    """``demos`` with the wrench the environment exerts on the tool, by ``conventions.wrench_sign``.
+
+    Every loader ends here (files, and ROS bags on the command line).
+
+    Warns:
+        ForceSignWarning: for each demonstration whose force still looks inverted
+            (:func:`~phasemodels.force_sign.check_force_sign`).
+    """
+    if conventions.wrench_sign == "tool":  # the reaction: forces and torques about the same point, negated
+        demos = [dataclasses.replace(demo, wrench=-demo.wrench) for demo in demos]
+    check_force_sign(demos)
+    return list(demos)
 
 
 def check_magnitudes(demos: Sequence[Demonstration]) -> None:
@@ -260,16 +302,22 @@ def _first_quaternion(table: dict[str, np.ndarray]) -> np.ndarray:
     return quaternion / np.linalg.norm(quaternion)
 
 
-def _read_contract_table(path: Path) -> dict[str, np.ndarray]:
+def _read_contract_table(path: Path, conventions: FileConventions) -> dict[str, np.ndarray]:
     """The validated contract columns of one file: float64 ``(L,)`` arrays by name.
 
-    ``phase`` (when present) is int64. Optional column sets appear all or not at all.
+    The column map is applied to the header first, and the quaternion columns are
+    returned scalar last. ``phase`` (when present) is int64. Optional column sets
+    appear all or not at all.
     """
     frame = _read_frame(path)
     if len(frame) == 0:
         raise DemonstrationFileError(path, "has a header but no data rows")
+    try:
+        frame.columns = conventions.rename([str(name) for name in frame.columns])
+    except ValueError as error:
+        raise DemonstrationFileError(path, str(error)) from None
     columns = list(frame.columns)
-    duplicated = sorted({name for name in columns if columns.count(name) > 1} & set(_contract_names()))
+    duplicated = sorted({name for name in columns if columns.count(name) > 1} & set(CONTRACT_NAMES))
     if duplicated:
         raise DemonstrationFileError(path, "column appears more than once", column=duplicated)
     missing = [name for name in REQUIRED_NAMES if name not in columns]
@@ -298,14 +346,9 @@ def _read_contract_table(path: Path) -> dict[str, np.ndarray]:
         raise DemonstrationFileError(path, f"has {length} samples; at least {MIN_SAMPLES} are needed")
     _check_time(path, table[TIME_NAME])
     if QUATERNION_NAMES[0] in table:
+        table.update(conventions.scalar_last(table))
         _check_quaternion_norms(path, np.stack([table[name] for name in QUATERNION_NAMES], axis=1))
     return table
-
-
-def _contract_names() -> tuple[str, ...]:
-    return (
-        TIME_NAME, *POSITION_NAMES, *QUATERNION_NAMES, *FORCE_NAMES, *TORQUE_NAMES, PHASE_NAME,
-    )
 
 
 def _read_frame(path: Path) -> pd.DataFrame:

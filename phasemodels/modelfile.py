@@ -11,7 +11,7 @@ The tensors are the model's ``state_dict`` (plus optional tensors named
      "hyperparameters": {"l2": 1.0, "ridge": 1.0, "covariance_floor": 1e-06},
      "options": {"wrench_observation": true, "wrench_min_std": 0.2, "wrench_dof": 4.0, "mirror": null,
                  "ordered": true, "min_duration": 1, "sticking": true, "dynamics_order": 2, "init": "auto"},
-     "dtype": "float64", "orientation_reference": null,
+     "dtype": "float64", "orientation_reference": null, "sample_period": 0.01,
      "fit": {"log_likelihood": ..., "converged": true, "iterations": 12, "restarts": 3, "method": "em", ...},
      "extras": {...}, "extra_tensors": ["extras.stiffness", ...]}
 
@@ -19,6 +19,10 @@ Loading never unpickles: safetensors holds raw numbers only, and the header is
 JSON. A model with a custom (callable) transition feature function stores the
 function's name; loading it needs the same callable passed as
 ``transition_features=``.
+
+``sample_period`` is the period in seconds of the samples the model was fitted on
+(null when unknown: files written before it was stored, or models saved without
+it); ``phasemodels segment`` resamples a recording onto it.
 
 ``checksum`` is ``"sha256:<hex>"``, the SHA-256 of every tensor's name, dtype,
 shape and bytes in sorted name order (:func:`tensor_checksum`); loading verifies
@@ -98,6 +102,8 @@ STRUCTURE_OPTIONS = tuple(name for name, option in OPTIONS.items() if option.sto
 MAX_HEADER_BYTES = 16 * 2**20
 MAX_JSON_DEPTH = 32
 MAX_PHASES = 1000
+# A recording samples at least once an hour (this also bounds an integer that float() could not hold).
+MAX_SAMPLE_PERIOD = 3600.0
 MAX_COORDINATES = 256
 # The smallest variance of a fitted covariance, relative to its covariance floor Psi (the
 # component's ``prior_scale``, ``covariance_floor`` times the data's variance): every M-step
@@ -140,6 +146,8 @@ class ModelHeader:
         orientation_reference: the quaternion (scalar last) the state's rotation chart is
             relative to, which files segmented with the model are measured against (None:
             no orientation, or a file written before it was stored).
+        sample_period: seconds between the samples the model was fitted on (None: not
+            stored, as in files written before it was).
         fit: the fit summary saved with the model (empty when none was given).
         extras: the JSON extras (e.g. impedance primitives).
         extra_tensors: the ``extras.*`` tensors, by name without the prefix.
@@ -158,6 +166,7 @@ class ModelHeader:
     config: ModelConfig
     dtype: str
     orientation_reference: np.ndarray | None = None
+    sample_period: float | None = None
     fit: dict[str, Any] = field(default_factory=dict)
     extras: dict[str, Any] = field(default_factory=dict)
     extra_tensors: dict[str, torch.Tensor] = field(default_factory=dict, repr=False)
@@ -219,6 +228,7 @@ def save_model(
     extras: Mapping[str, Any] | None = None,
     overwrite: bool = False,
     extra_tensors: Mapping[str, torch.Tensor | np.ndarray] | None = None,
+    sample_period: float | None = None,
 ) -> Path:
     """Write a fitted ``model`` to ``path`` (one ``.safetensors`` file); returns the path.
 
@@ -228,6 +238,7 @@ def save_model(
         extras: a JSON-able dict stored as is (e.g. impedance primitives).
         overwrite: replace an existing file.
         extra_tensors: arrays stored as tensors ``extras.<name>``.
+        sample_period: seconds between the samples the model was fitted on (None: unknown).
 
     The file is written beside the target and put in place (:func:`~phasemodels.files.write_atomically`:
     exclusive creation without ``overwrite``, the user's umask), so a failure leaves nothing
@@ -241,6 +252,10 @@ def save_model(
         raise ModelFileError(path, "exists already; pass overwrite=True (on the command line --force) to replace it")
     if not path.parent.is_dir():
         raise ModelFileError(path, f"directory {path.parent} does not exist")
+    if sample_period is not None and not 0.0 < sample_period <= MAX_SAMPLE_PERIOD:
+        raise ModelFileError(
+            path, f"sample_period must be a number of seconds above 0 and at most {MAX_SAMPLE_PERIOD:g}, got {sample_period!r}"
+        )
     dtype = {value: key for key, value in DTYPES.items()}.get(model.dtype)
     if dtype is None:
         raise ModelFileError(path, f"cannot store a model of dtype {model.dtype}; use float64 or float32")
@@ -262,6 +277,7 @@ def save_model(
         "options": {name: model.config.to_dict()[name] for name in STRUCTURE_OPTIONS},
         "dtype": dtype,
         "orientation_reference": None if model.orientation_reference is None else [float(v) for v in model.orientation_reference],
+        "sample_period": None if sample_period is None else float(sample_period),
         "fit": dict(fit_summary or {}),
         "extras": dict(extras or {}),
         "extra_tensors": sorted(name for name in tensors if name.startswith(EXTRAS_PREFIX)),
@@ -338,6 +354,7 @@ def load_model(
         config=model.config,
         dtype=header["dtype"],
         orientation_reference=model.orientation_reference,
+        sample_period=header["sample_period"],
         fit=header["fit"],
         extras=header["extras"],
         extra_tensors=extra,
@@ -445,6 +462,7 @@ def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
     _check_hyperparameters(path, header["hyperparameters"])
     _check_options(path, header["options"])
     _check_orientation_reference(path, header)
+    _check_sample_period(path, header)
     return header
 
 
@@ -459,6 +477,20 @@ def _check_orientation_reference(path: Path, header: dict[str, Any]) -> None:
         raise ModelFileError(
             path, f"the header's orientation_reference is {_short(reference)}; it must be null or a unit quaternion [qx, qy, qz, qw]"
         )
+
+
+def _check_sample_period(path: Path, header: dict[str, Any]) -> None:
+    """The optional ``sample_period``: null, or a positive finite number of seconds (files before it have none)."""
+    period = header.setdefault("sample_period", None)
+    if period is None:
+        return
+    number = isinstance(period, (int, float)) and not isinstance(period, bool)
+    if not (number and 0.0 < period <= MAX_SAMPLE_PERIOD):
+        raise ModelFileError(
+            path, f"the header's sample_period is {_short(period)}; it must be null or a number of seconds "
+                  f"above 0 and at most {MAX_SAMPLE_PERIOD:g}"
+        )
+    header["sample_period"] = float(period)
 
 
 def _check_hyperparameters(path: Path, hyperparameters: Mapping[str, Any]) -> None:
