@@ -17,10 +17,28 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.distributions import constraints
 
 from inference import linear_gaussian_log_prior, padded_weighted_linear_regression, whitened_residual_log_density
+
+from .components import (
+    OFFSET_PRIOR_SCALE,
+    OnlineStep,
+    Parameter,
+    SiteMap,
+    SiteScales,
+    Snapshot,
+    covariance_site_values,
+    covariance_sites,
+    declared_arrays,
+    free_parameter_count,
+    normal_site,
+    scale_tril_from_sites,
+    to_numpy,
+)
 
 
 def linear_gaussian_log_density(
@@ -43,16 +61,26 @@ def linear_gaussian_log_density(
             increment: ``(N, T, m)`` s_{t+1} - s_t.
         lag_matrix: ``(K, m, l)`` C_k.
     """
+    whitening, constant = residual_whitening(transition_matrix, input_matrix, scale_tril, lag_matrix)
+    return whitened_residual_log_density(state, wrench, increment, whitening, constant)
+
+
+def residual_whitening(
+    transition_matrix: Tensor, input_matrix: Tensor, scale_tril: Tensor, lag_matrix: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """``(K, m, q)`` G_k and ``(K,)`` c_k with log N(step | phase k) = c_k - |G_k z|^2 / 2 for the
+    stacked columns ``z = [s_t, l_t, w_t, 1, s_{t+1} - s_t]`` (of size q; see
+    :func:`linear_gaussian_log_density` for the arguments)."""
     num_phases, dim = transition_matrix.shape[:2]
     # The whitened residual L_k^{-1} (Delta s - (A_k - I) s - C_k l - B_k a) is linear in the
-    # stacked columns z = [s, l, w, 1, Delta s]. Predicting the increment, not s_{t+1}, keeps
-    # large absolute positions from costing precision.
-    eye = torch.eye(dim, dtype=state.dtype, device=state.device)
+    # stacked columns. Predicting the increment, not s_{t+1}, keeps large absolute positions
+    # from costing precision.
+    eye = torch.eye(dim, dtype=transition_matrix.dtype, device=transition_matrix.device)
     regressor_map = eye - transition_matrix if lag_matrix is None else torch.cat([eye - transition_matrix, -lag_matrix], -1)
     residual_map = torch.cat([regressor_map, -input_matrix, eye.expand(num_phases, dim, dim)], -1)
-    whitening = torch.linalg.solve_triangular(scale_tril, residual_map, upper=False)  # (K, m, q)
+    whitening = torch.linalg.solve_triangular(scale_tril, residual_map, upper=False)
     constant = -torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1) - 0.5 * dim * math.log(2 * math.pi)
-    return whitened_residual_log_density(state, wrench, increment, whitening, constant)
+    return whitening, constant
 
 
 def increment_floor(increments: Tensor, covariance_floor: float) -> Tensor:
@@ -99,6 +127,11 @@ class LinearGaussianDynamics(nn.Module):
         """``(K, m, m)`` Sigma_k."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
+    @property
+    def _lags(self) -> Tensor | None:
+        """C_k, or None for first-order dynamics."""
+        return self.lag_matrix if self.order > 1 else None
+
     observed_early = False  # s_{t+1} arrives one sample after the step's phase must be known
 
     def set_prior(self, data) -> None:
@@ -114,8 +147,7 @@ class LinearGaussianDynamics(nn.Module):
     def log_likelihood(self, data) -> Tensor:
         """``(N, T, K)`` log density of every step under every phase."""
         return linear_gaussian_log_density(
-            self.transition_matrix, self.input_matrix, self.scale_tril, data.regressors, data.wrench, data.increment,
-            self.lag_matrix if self.order > 1 else None,
+            self.transition_matrix, self.input_matrix, self.scale_tril, data.regressors, data.wrench, data.increment, self._lags
         )
 
     def mean_increment(self, data) -> Tensor:
@@ -150,5 +182,78 @@ class LinearGaussianDynamics(nn.Module):
 
     def num_free_parameters(self) -> int:
         """A_k, C_k, B_k (with offset) and the symmetric Sigma_k of every phase."""
-        m, d = self.state_dim, self.wrench_dim + 1
-        return self.num_phases * (self.order * m * m + m * d + m * (m + 1) // 2)
+        return free_parameter_count(self.parameter_declarations())
+
+    # -- the component protocol (phasemodels.components) ---------------------------------------
+
+    def parameter_declarations(self) -> tuple[Parameter, ...]:
+        """A_k, C_k (order above 1), B_k, Sigma_k's Cholesky factor, and the data-scaled prior."""
+        k, m, w, p = self.num_phases, self.state_dim, self.wrench_dim, self.order
+        real = constraints.real
+        lags = (Parameter("lag_matrix", (k, m, (p - 1) * m), real, "C_k: coefficients of the earlier increments, latest first"),)
+        return (
+            Parameter("transition_matrix", (k, m, m), real, "A_k: the state's coefficients of s_{t+1}"),
+            *(lags if p > 1 else ()),
+            Parameter("input_matrix", (k, m, w + 1), real, "B_k: the wrench's coefficients, the offset last"),
+            Parameter("scale_tril", (k, m, m), constraints.lower_cholesky, "the Cholesky factor of Sigma_k"),
+            Parameter("prior_precision", (p * m + w,), constraints.nonnegative, "ridge precision of every regressor", False),
+            Parameter("prior_scale", (m, m), constraints.positive_semidefinite, "inverse-Wishart scale of Sigma_k", False),
+        )
+
+    def snapshot(self) -> Snapshot:
+        """The declared buffers, and ``whitening`` G_k and ``constant`` c_k of :func:`residual_whitening`."""
+        whitening, constant = residual_whitening(self.transition_matrix, self.input_matrix, self.scale_tril, self._lags)
+        return {**declared_arrays(self), "whitening": to_numpy(whitening), "constant": to_numpy(constant)}
+
+    @staticmethod
+    def numpy_log_density(snapshot: Snapshot, step: OnlineStep) -> np.ndarray:
+        """``(K,)`` log density of one online step under every phase (numpy, from :meth:`snapshot`)."""
+        columns = np.concatenate([step.state, step.lags, step.wrench, _ONE, step.increment])
+        whitened = snapshot["whitening"] @ columns  # (K, m)
+        return snapshot["constant"] - 0.5 * (whitened * whitened).sum(-1)
+
+    def pyro_sites(self) -> SiteMap:
+        """``coefficients`` [A_k - I, B_k without offset] per increment std / regressor std,
+        ``offset`` (the increment at the data's mean regressor, centred, in increment stds) and
+        ``noise_*`` (Sigma_k in increment stds). C_k has no site: with order above 1 the Pyro
+        model refuses the dynamics."""
+        k, m, w, like = self.num_phases, self.state_dim, self.wrench_dim, self.transition_matrix
+        sites = (
+            normal_site("coefficients", (k, m, m + w), lambda: 1.0 / math.sqrt(self.ridge), like),
+            normal_site("offset", (k, m), lambda: OFFSET_PRIOR_SCALE, like),
+            *covariance_sites("noise", (k,), m, like),
+        )
+        real = constraints.real
+        determines = {"transition_matrix": real, "input_matrix": real, "scale_tril": constraints.lower_cholesky}
+        return SiteMap(sites, determines, _dynamics_sites, _dynamics_from_sites)
+
+
+_ONE = np.ones(1)
+
+
+def _dynamics_sites(parameters: dict[str, Tensor], scales: SiteScales) -> dict[str, Tensor]:
+    """The values of :meth:`LinearGaussianDynamics.pyro_sites` for A_k, B_k and Sigma_k's factor."""
+    transition_matrix, input_matrix = parameters["transition_matrix"], parameters["input_matrix"]
+    eye = torch.eye(transition_matrix.shape[-1], dtype=transition_matrix.dtype, device=transition_matrix.device)
+    physical = torch.cat([transition_matrix - eye, input_matrix[:, :, :-1]], -1)
+    centred_offset = input_matrix[:, :, -1] + physical @ scales.regressor_mean
+    return {
+        "coefficients": physical * scales.regressor_scale / scales.increment_scale[:, None],
+        "offset": (centred_offset - scales.increment_mean) / scales.increment_scale,
+        **covariance_site_values("noise", parameters["scale_tril"], scales.increment_scale),
+    }
+
+
+def _dynamics_from_sites(sites: dict[str, Tensor], scales: SiteScales) -> dict[str, Tensor]:
+    """A_k, B_k and Sigma_k's factor from the values of :meth:`LinearGaussianDynamics.pyro_sites`."""
+    coefficients = sites["coefficients"]
+    m = coefficients.shape[-2]
+    physical = coefficients * scales.increment_scale[:, None] / scales.regressor_scale
+    centred_offset = scales.increment_mean + scales.increment_scale * sites["offset"]
+    offset = centred_offset - physical @ scales.regressor_mean
+    eye = torch.eye(m, dtype=coefficients.dtype, device=coefficients.device)
+    return {
+        "transition_matrix": eye + physical[..., :m],
+        "input_matrix": torch.cat([physical[..., m:], offset[..., None]], -1),
+        "scale_tril": scale_tril_from_sites("noise", sites, scales.increment_scale),
+    }

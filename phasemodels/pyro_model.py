@@ -8,9 +8,17 @@ observation when the model has one), evaluated at the sampled parameters, enter
 Pyro's :class:`~pyro.distributions.DiscreteHMM` (a parallel reduction over time),
 so the Pyro model and the exact forward pass cannot disagree.
 
-Pyro sites live in standardised units, so that one optimiser step size suits all
-of them (a velocity of 4e-4 m per step and a logit weight of 10 are both O(1)
-there):
+Each component of the model describes its own sites (its
+:meth:`~phasemodels.components.Component.pyro_sites`: names, shapes, supports,
+default priors, and the transforms between its parameters and the site values);
+this module iterates ``model.named_components()`` and holds only the generic
+machinery (``pyro.param`` or ``pyro.sample`` per site, the DiscreteHMM). A component
+without sites, a fitted parameter that no site determines, or a declared constraint
+that no site expresses is refused (:func:`unsupported_options`, :func:`site_gaps`).
+
+The sites live in standardised units (:class:`~phasemodels.components.SiteScales`),
+so that one optimiser step size suits all of them (a velocity of 4e-4 m per step and
+a logit weight of 10 are both O(1) there). The components of today have these:
 
 ==================== ============== =====================================================
 site                 shape          meaning
@@ -36,10 +44,9 @@ step's transition logits, and the initial logits are uniform.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-import math
-from dataclasses import dataclass
-from typing import Mapping
+from typing import Any, Mapping, NamedTuple
 
 import pyro
 import pyro.distributions as dist
@@ -51,25 +58,96 @@ from torch import Tensor, nn
 
 from inference import HMMPotentials
 
+from .components import SiteMap, SiteScales
+from .config import OPTIONS, PRESETS, ModelConfig
+from .demonstration import FORCE_NAMES, POSITION_NAMES
 from .model import InputDrivenARHMM, PreparedData
-from .wrench_observation import WrenchObservation
 
-# The options the Pyro model cannot represent yet, and the value each must have: its sites
-# are first-order dynamics over the phases (no sticking or duration sub-states), and the
-# wrench term's eigenvalue floor is an M-step constraint that no site's support expresses.
-REQUIRED_VALUES = {"min_duration": 1, "sticking": False, "dynamics_order": 1, "wrench_min_std": 0.0}
-OFFSET_PRIOR_SCALE = 10.0  # increment stds: the offset prior is weak (EM's is flat)
-NOISE_PRIOR_SCALE = 1.0  # increment stds: no phase is noisier than all increments together
+__all__ = ["ARHMMPyroModel", "SiteScales", "em_log_prior", "load_state", "site_gaps", "unsupported_options"]
+
+# Options of the state space, not of a component, and the value the Pyro model needs: its
+# DiscreteHMM runs over the model's states, without the counters of a minimum phase duration.
+STATE_SPACE_REQUIREMENTS = {"min_duration": 1}
 
 
-def unsupported_options(config) -> str | None:
-    """What in a :class:`~phasemodels.config.ModelConfig` the Pyro model cannot honour, in words, or None."""
-    names = [name for name, value in REQUIRED_VALUES.items() if getattr(config, name) != value]
-    if not names:
-        return None
-    refused = ", ".join(f"{name}={getattr(config, name)!r}" for name in names)
-    needed = ", ".join(f"{name}={REQUIRED_VALUES[name]!r}" for name in names)
-    return f"{refused} not supported (it needs {needed})"
+class Gap(NamedTuple):
+    """Something in a model that the Pyro model cannot represent.
+
+    Attributes:
+        rank: 0 a component without sites, 1 a fitted parameter that no site determines,
+            2 a declared constraint that the sites do not express (the order refusals name them in).
+        key: the component's ``state_dict`` prefix (rank 0) or the parameter's key.
+        reason: the gap in words.
+    """
+
+    rank: int
+    key: str
+    reason: str
+
+
+def site_gaps(model: InputDrivenARHMM) -> list[Gap]:
+    """What the Pyro model cannot represent in the built ``model``, from its components' declarations."""
+    gaps = []
+    for prefix, component in model.named_components():
+        site_map = component.pyro_sites()
+        if site_map is None:
+            gaps.append(Gap(0, prefix, f"{prefix} ({type(component).__name__}), which has no Pyro sites"))
+            continue
+        for parameter in (p for p in component.parameter_declarations() if p.fitted):
+            key, expressed = f"{prefix}.{parameter.name}", site_map.determines.get(parameter.name)
+            if expressed is None:
+                gaps.append(Gap(1, key, f"{key}, which no site determines"))
+            elif expressed != parameter.constraint:
+                gaps.append(Gap(2, key, f"{key} constrained to {parameter.constraint}, which no site expresses"))
+    return sorted(gaps, key=lambda gap: gap.rank)
+
+
+def unsupported_options(config: ModelConfig) -> str | None:
+    """What in a :class:`~phasemodels.config.ModelConfig` the Pyro model cannot honour, in words, or None.
+
+    Besides :data:`STATE_SPACE_REQUIREMENTS`, an option is refused when the model it
+    builds has a gap (:func:`site_gaps`) that the option's value in the ``paper`` preset
+    (whose model the sites were written for) closes, and the refusal names that value
+    as the one needed. A gap that no single option closes is named as it is.
+    """
+    needed = {name: value for name, value in STATE_SPACE_REQUIREMENTS.items() if getattr(config, name) != value}
+    unexplained = []
+    gaps = site_gaps(_probe(config))
+    alternatives = _paper_alternatives(config) if gaps else {}
+    for gap in gaps:
+        closing = {name: value for name, (value, keys) in alternatives.items() if gap.key not in keys}
+        if closing:
+            needed.update(closing)
+        else:
+            unexplained.append(gap.reason)
+    parts = []
+    if needed:
+        refused = ", ".join(f"{name}={getattr(config, name)!r}" for name in needed)
+        parts.append(f"{refused} not supported (it needs {', '.join(f'{name}={value!r}' for name, value in needed.items())})")
+    if unexplained:
+        parts.append(f"{'; '.join(unexplained)}: not supported")
+    return "; ".join(parts) or None
+
+
+def _probe(config: ModelConfig) -> InputDrivenARHMM:
+    """A model of ``config`` with its components built (two phases, positions and forces)."""
+    return InputDrivenARHMM(2, preset=config).build(POSITION_NAMES, FORCE_NAMES)
+
+
+def _paper_alternatives(config: ModelConfig) -> dict[str, tuple[Any, set[str]]]:
+    """For every option that may take its ``paper`` value alone (no other option needs it):
+    that value, and the keys of the gaps of the model with it."""
+    alternatives = {}
+    for name in OPTIONS:
+        value = getattr(PRESETS["paper"], name)
+        if getattr(config, name) == value:
+            continue
+        try:
+            changed = dataclasses.replace(config, **{name: value})
+        except ValueError:  # another option of the configuration needs this one's value
+            continue
+        alternatives[name] = (value, {gap.key for gap in site_gaps(_probe(changed))})
+    return alternatives
 
 
 class LogDensity(dist.TorchDistribution):
@@ -94,46 +172,6 @@ class LogDensity(dist.TorchDistribution):
         return self.log_density.expand(broadcast_shape(value.shape, self.log_density.shape))
 
 
-@dataclass(frozen=True)
-class SiteScales:
-    """Data statistics that define the standardised site units.
-
-    Attributes:
-        regressor_mean, regressor_scale: ``(m + w,)`` mean and std of ``[s_t, w_t]`` over valid steps.
-        increment_mean, increment_scale: ``(m,)`` mean and std of ``s_{t+1} - s_t``.
-        feature_scale: ``(D,)`` std of the transition features (1 for the constant and constant features).
-        wrench_mean, wrench_scale: ``(w,)`` mean and std of the wrench.
-    """
-
-    regressor_mean: Tensor
-    regressor_scale: Tensor
-    increment_mean: Tensor
-    increment_scale: Tensor
-    feature_scale: Tensor
-    wrench_mean: Tensor
-    wrench_scale: Tensor
-
-    @classmethod
-    def from_data(cls, data: PreparedData) -> "SiteScales":
-        """Statistics of the valid steps of ``data`` (the samples EM's priors are scaled by)."""
-        mask = data.mask
-        regressors, increments = torch.cat([data.state[mask], data.wrench[mask]], -1), data.increment[mask]
-        features = data.features[mask]
-        tiny = torch.finfo(regressors.dtype).tiny
-        feature_scale = features.std(0)
-        feature_scale = torch.where(feature_scale > 0, feature_scale, torch.ones_like(feature_scale))
-        feature_scale[-1] = 1.0
-        return cls(
-            regressors.mean(0),
-            regressors.std(0).clamp_min(tiny),
-            increments.mean(0),
-            increments.std(0).clamp_min(tiny),
-            feature_scale,
-            data.wrench[mask].mean(0),
-            data.wrench[mask].std(0).clamp_min(tiny),
-        )
-
-
 class ARHMMPyroModel:
     """A Pyro model of an :class:`InputDrivenARHMM` on one prepared batch.
 
@@ -143,7 +181,8 @@ class ARHMMPyroModel:
 
     Args:
         model: a built model; its buffers are the initial values (and the fixed
-            values of :meth:`enumerated_model`).
+            values of :meth:`enumerated_model`). ``NotImplementedError`` if it has a
+            :func:`site_gaps` gap.
         data: ``model.prepare(demos)``.
         bayesian: ``False``: sites are ``pyro.param`` initialised from the buffers,
             plus ``pyro.factor("log_prior", ...)`` with EM's own log prior, so the
@@ -165,9 +204,18 @@ class ARHMMPyroModel:
             raise ValueError("the model has no parameters yet: call model.prepare(demos) or build() first")
         if isinstance(priors, str) and priors != "em":
             raise ValueError(f"priors must be None, 'em' or a mapping of site names to distributions, not {priors!r}")
+        gaps = site_gaps(model)
+        if gaps:
+            raise NotImplementedError(f"the Pyro model cannot represent {'; '.join(gap.reason for gap in gaps)}")
         self.model, self.data, self.bayesian = model, data, bayesian
         self.scales = SiteScales.from_data(data)
-        self.site_shapes = {name: tuple(value.shape) for name, value in self.initial_sites().items()}
+        self.site_maps: list[tuple[str, nn.Module, SiteMap]] = [
+            (prefix, component, component.pyro_sites()) for prefix, component in model.named_components()
+        ]
+        self.sites = {site.name: site for _, _, site_map in self.site_maps for site in site_map.sites}
+        if len(self.sites) < sum(len(site_map.sites) for _, _, site_map in self.site_maps):
+            raise ValueError("two components of the model declare a Pyro site of the same name")
+        self.site_shapes = {name: site.shape for name, site in self.sites.items()}
         self.priors = self._resolve_priors(priors)
 
     # -- the Pyro models ------------------------------------------------------------------
@@ -232,32 +280,15 @@ class ARHMMPyroModel:
     # -- priors ------------------------------------------------------------------------------
 
     def default_priors(self) -> dict[str, dist.Distribution]:
-        """Weakly informative priors in site units, matched to EM's where EM's are proper.
+        """Weakly informative priors in site units, matched to EM's where EM's are proper: each
+        site's own (:meth:`phasemodels.components.Site.prior`), as a Pyro distribution.
 
         * ``coefficients``: Normal(0, 1/sqrt(ridge)), EM's ridge prior with Sigma at the increments' variance;
         * ``offset`` (and ``wrench_mean``): Normal(0, 10) (EM's are flat);
         * ``*noise_scale``: HalfNormal(1); ``*noise_correlation``: LKJ-Cholesky(concentration 1);
         * weights: Normal(0, 1/sqrt(l2)), exactly EM's L2 prior on standardised features.
         """
-        like = self.scales.regressor_mean
-        scales = {
-            "coefficients": 1.0 / math.sqrt(self.model.ridge),
-            "offset": OFFSET_PRIOR_SCALE,
-            "wrench_mean": OFFSET_PRIOR_SCALE,
-            "initial_weights": 1.0 / math.sqrt(self.model.l2),
-            "transition_weights": 1.0 / math.sqrt(self.model.l2),
-        }
-        priors: dict[str, dist.Distribution] = {}
-        for name, shape in self.site_shapes.items():
-            if name in scales:
-                base = dist.Normal(like.new_zeros(()), like.new_tensor(scales[name]))
-            elif name.endswith("noise_scale"):
-                base = dist.HalfNormal(like.new_tensor(NOISE_PRIOR_SCALE))
-            else:  # a correlation's Cholesky factor per phase
-                base = dist.LKJCholesky(shape[-1], like.new_tensor(1.0))
-            batch = shape[: len(shape) - len(base.event_shape)]
-            priors[name] = base.expand(batch).to_event(len(batch))
-        return priors
+        return {name: _as_pyro(site.prior()) for name, site in self.sites.items()}
 
     def _resolve_priors(self, priors) -> dict[str, dist.Distribution] | None:
         if priors == "em":
@@ -279,37 +310,22 @@ class ARHMMPyroModel:
     def _parameter_sites(self) -> dict[str, Tensor]:
         if not self.bayesian:  # the initial values are computed only while the param store lacks them
             return {
-                name: pyro.param(name, functools.partial(self._initial_site, name), _support(name, len(shape)))
-                for name, shape in self.site_shapes.items()
+                name: pyro.param(name, functools.partial(self._initial_site, name), site.support)
+                for name, site in self.sites.items()
             }
         if self.priors is None:
-            return {
-                name: pyro.sample(name, dist.ImproperUniform(_support(name, len(shape)), (), shape))
-                for name, shape in self.site_shapes.items()
-            }
+            return {name: pyro.sample(name, dist.ImproperUniform(site.support, (), site.shape)) for name, site in self.sites.items()}
         return {name: pyro.sample(name, prior) for name, prior in self.priors.items()}
 
     @property
     def state_keys(self) -> tuple[str, ...]:
-        """The ``state_dict`` keys the sites determine."""
-        keys = (
-            "emissions.0.transition_matrix",
-            "emissions.0.input_matrix",
-            "emissions.0.scale_tril",
-            "transitions.initial_weights",
-            "transitions.transition_weights",
+        """The ``state_dict`` keys the sites determine: every component's declared fitted parameters."""
+        return tuple(
+            f"{prefix}.{parameter.name}"
+            for prefix, component, _ in self.site_maps
+            for parameter in component.parameter_declarations()
+            if parameter.fitted
         )
-        if self.wrench_prefix is not None:
-            keys += (f"{self.wrench_prefix}.mean", f"{self.wrench_prefix}.scale_tril")
-        return keys
-
-    @property
-    def wrench_prefix(self) -> str | None:
-        """Module path of the model's wrench observation, or None without one."""
-        for name, module in self.model.named_modules():
-            if isinstance(module, WrenchObservation):
-                return name
-        return None
 
     def buffer_state(self) -> dict[str, Tensor]:
         """The model's current physical parameters, keyed like its ``state_dict``."""
@@ -325,86 +341,36 @@ class ARHMMPyroModel:
         The weights are shifted so that the reference entries are zero, which
         leaves every softmax unchanged.
         """
-        dyn, tr, scales = self.model.dynamics, self.model.transitions, self.scales
-        m = dyn.state_dim
-        eye = torch.eye(m, dtype=dyn.transition_matrix.dtype, device=dyn.transition_matrix.device)
-        physical = torch.cat([dyn.transition_matrix - eye, dyn.input_matrix[:, :, :-1]], -1)
-        centred_offset = dyn.input_matrix[:, :, -1] + physical @ scales.regressor_mean
-        sites = {
-            "coefficients": physical * scales.regressor_scale / scales.increment_scale[:, None],
-            "offset": (centred_offset - scales.increment_mean) / scales.increment_scale,
-        }
-        sites.update(_covariance_sites("noise", dyn.scale_tril, scales.increment_scale))
-        initial = tr.initial_weights - tr.initial_weights[:1]
-        k = tr.num_phases
-        diagonal = tr.transition_weights[torch.arange(k), torch.arange(k)]
-        transition = tr.transition_weights - diagonal[:, None, :]
-        off_diagonal = ~torch.eye(k, dtype=torch.bool, device=transition.device)
-        sites["initial_weights"] = initial[1:] * scales.feature_scale
-        sites["transition_weights"] = transition[off_diagonal].reshape(k, k - 1, -1) * scales.feature_scale
-        if self.wrench_prefix is not None:
-            wrench = self.model.get_submodule(self.wrench_prefix)
-            sites["wrench_mean"] = (wrench.mean - scales.wrench_mean) / scales.wrench_scale
-            sites.update(_covariance_sites("wrench_noise", wrench.scale_tril, scales.wrench_scale))
+        sites: dict[str, Tensor] = {}
+        for _, component, site_map in self.site_maps:
+            parameters = {name: getattr(component, name) for name in site_map.determines}
+            sites.update(site_map.to_sites(parameters, self.scales))
         return sites
 
     def state_from_sites(self, sites: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Physical parameters (``state_dict`` keys) from site values; differentiable."""
-        scales = self.scales
-        coefficients = sites["coefficients"]
-        m = coefficients.shape[-2]
-        physical = coefficients * scales.increment_scale[:, None] / scales.regressor_scale
-        centred_offset = scales.increment_mean + scales.increment_scale * sites["offset"]
-        offset = centred_offset - physical @ scales.regressor_mean
-        eye = torch.eye(m, dtype=coefficients.dtype, device=coefficients.device)
-        initial = sites["initial_weights"] / scales.feature_scale
-        transition = sites["transition_weights"] / scales.feature_scale
-        state = {
-            "emissions.0.transition_matrix": eye + physical[..., :m],
-            "emissions.0.input_matrix": torch.cat([physical[..., m:], offset[..., None]], -1),
-            "emissions.0.scale_tril": _scale_tril("noise", sites, scales.increment_scale),
-            "transitions.initial_weights": torch.cat([torch.zeros_like(initial[:1]), initial], 0),
-            "transitions.transition_weights": _insert_diagonal_zeros(transition),
+        return {
+            f"{prefix}.{name}": value
+            for prefix, _, site_map in self.site_maps
+            for name, value in site_map.from_sites(sites, self.scales).items()
         }
-        if self.wrench_prefix is not None:
-            state[f"{self.wrench_prefix}.mean"] = scales.wrench_mean + scales.wrench_scale * sites["wrench_mean"]
-            state[f"{self.wrench_prefix}.scale_tril"] = _scale_tril("wrench_noise", sites, scales.wrench_scale)
-        return state
 
     def load(self, state: Mapping[str, Tensor]) -> None:
         """Write physical parameters (``state_dict`` keys, e.g. a posterior mean) into the model."""
         load_state(self.model, state)
 
 
-def _support(name: str, rank: int) -> constraints.Constraint:
-    """The support of a site of ``rank`` dimensions, all of them event dimensions."""
-    if name.endswith("noise_scale"):
-        base = constraints.positive
-    elif name.endswith("noise_correlation"):
-        base = constraints.corr_cholesky
-    else:
-        base = constraints.real
-    return constraints.independent(base, rank - base.event_dim)
-
-
-def _covariance_sites(prefix: str, scale_tril: Tensor, unit: Tensor) -> dict[str, Tensor]:
-    """Standard deviations (in ``unit``) and the correlation's Cholesky factor of ``L L^T``.
-
-    A one-dimensional covariance has no correlation site.
-    """
-    covariance = scale_tril @ scale_tril.transpose(-1, -2) / (unit[:, None] * unit[None, :])
-    std = torch.diagonal(covariance, dim1=-2, dim2=-1).sqrt()
-    sites = {f"{prefix}_scale": std}
-    if unit.shape[0] > 1:
-        sites[f"{prefix}_correlation"] = torch.linalg.cholesky(covariance) / std[..., None]
-    return sites
-
-
-def _scale_tril(prefix: str, sites: Mapping[str, Tensor], unit: Tensor) -> Tensor:
-    """Physical Cholesky factor from the sites of :func:`_covariance_sites`."""
-    std = sites[f"{prefix}_scale"]
-    correlation = sites.get(f"{prefix}_correlation", torch.ones_like(std[..., None]))
-    return unit[:, None] * std[..., None] * correlation
+def _as_pyro(prior: torch.distributions.Distribution) -> dist.TorchDistribution:
+    """A torch distribution as the Pyro class that wraps its class, with the same state
+    (Pyro's distributions are torch's with Pyro's methods added)."""
+    if isinstance(prior, torch.distributions.Independent):
+        return _as_pyro(prior.base_dist).to_event(prior.reinterpreted_batch_ndims)
+    wrapper = getattr(dist, type(prior).__name__)
+    if not issubclass(wrapper, type(prior)):
+        raise TypeError(f"no Pyro distribution wraps {type(prior).__name__}")
+    converted = wrapper.__new__(wrapper)
+    converted.__dict__.update(prior.__dict__)
+    return converted
 
 
 def load_state(model: nn.Module, state: Mapping[str, Tensor]) -> None:
@@ -441,14 +407,3 @@ class _Call(nn.Module):
 
     def forward(self, *args):
         return getattr(self.model, self.method)(*args)
-
-
-def _insert_diagonal_zeros(off_diagonal: Tensor) -> Tensor:
-    """``(K, K, D)`` from the off-diagonal entries ``(K, K - 1, D)`` (row i without column i)."""
-    k = off_diagonal.shape[-3]
-    padded = torch.cat([off_diagonal, torch.zeros_like(off_diagonal[:, :1])], -2)  # column K - 1 is the zero
-    rows = torch.arange(k, device=off_diagonal.device)[:, None]
-    cols = torch.arange(k, device=off_diagonal.device)[None, :]
-    index = torch.where(cols < rows, cols, torch.where(cols == rows, k - 1, cols - 1))
-    return padded[rows, index]
-

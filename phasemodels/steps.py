@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -62,6 +63,13 @@ class StepTransform:
         """
         other_side = current[..., self.mirror_axis : self.mirror_axis + 1] > goal[..., self.mirror_axis : self.mirror_axis + 1]
         return 1 - 2 * (other_side * self.state_flips), 1 - 2 * (other_side * self.wrench_flips)
+
+    def numpy(self) -> "StepTransform":
+        """The same transform with numpy flips, for :meth:`factors` on numpy arrays (the fast filter)."""
+        if self.mirror_axis is None:
+            return self
+        as_array = lambda flips: np.asarray(flips.cpu() if isinstance(flips, Tensor) else flips, dtype=bool)  # noqa: E731
+        return StepTransform(self.lag_count, self.mirror_axis, as_array(self.state_flips), as_array(self.wrench_flips))
 
     def steps(self, state: Tensor, wrench: Tensor, goal: Tensor) -> Steps:
         """The steps of samples ``state (N, L, m)`` and ``wrench (N, L, w)`` towards ``goal (N, m)``."""

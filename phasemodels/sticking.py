@@ -200,6 +200,77 @@ class StickingSubstate(nn.Module):
         m = self.state_dim
         return m * (m + 1) // 2 + 3
 
+    # -- the component protocol (phasemodels.components) ---------------------------------------
+
+    def parameter_declarations(self) -> tuple:
+        """Sigma_rest's Cholesky factor, the free rows of Q and E (log probabilities), the bound B and the floor."""
+        from .components import Parameter, log_simplex
+
+        m, constraints = self.state_dim, torch.distributions.constraints
+        return (
+            Parameter("scale_tril", (m, m), constraints.lower_cholesky, "Sigma_rest's Cholesky factor (Sigma_rest <= B)"),
+            Parameter("bound_tril", (m, m), constraints.lower_cholesky, "B's Cholesky factor, the largest Sigma_rest", False),
+            Parameter("log_sticking_next", (2,), log_simplex, "log p(moving, sticking | sticking)"),
+            Parameter("log_moving_next", (2,), log_simplex, "log p(moving, resting | moving)"),
+            Parameter("log_entry", (2,), log_simplex, "log p(moving, sticking) entering a phase"),
+            Parameter("prior_scale", (m, m), constraints.positive_semidefinite, "inverse-Wishart scale of Sigma_rest", False),
+        )
+
+    def snapshot(self) -> dict:
+        """The declared buffers, the rest density's ``whitening`` and ``constant``, log Q and log E over all sub-states."""
+        from .components import declared_arrays, to_numpy
+
+        eye = torch.eye(self.state_dim, dtype=self.scale_tril.dtype, device=self.scale_tril.device)
+        whitening = torch.linalg.solve_triangular(self.scale_tril, eye, upper=False)
+        constant = -self.scale_tril.diagonal().log().sum() - 0.5 * self.state_dim * math.log(2 * math.pi)
+        return {
+            **declared_arrays(self),
+            "whitening": to_numpy(whitening),
+            "constant": float(constant),
+            "log_stay": to_numpy(self.log_stay),
+            "log_entry_all": to_numpy(self.log_entry_all),
+        }
+
+    def snapshot_for(self, num_phases: int) -> dict:
+        """:meth:`snapshot` with the constants of the 3 K states of ``num_phases`` phases: ``substates``
+        ``(K, 3, K, 3)``, the sub-state part of every state transition, and ``classes`` ``(3 K,)``, the
+        emission class of every state (both through the torch maps)."""
+        from .components import to_numpy
+
+        zeros = torch.zeros(num_phases, num_phases, dtype=self.log_entry.dtype, device=self.log_entry.device)
+        substates = self.joint_log_transition(zeros).reshape(num_phases, SUBSTATES, num_phases, SUBSTATES)
+        classes = self.state_terms(torch.arange(WRENCH_CLASSES * num_phases, device=self.log_entry.device))
+        return {**self.snapshot(), "substates": to_numpy(substates), "classes": to_numpy(classes)}
+
+    def pyro_sites(self) -> None:
+        """None: the Pyro model sums over the phases only, so it refuses the sub-state chain."""
+        return None
+
+    @staticmethod
+    def numpy_joint_log_likelihood(snapshot: dict, moving, step):
+        """``(3 K,)`` :meth:`joint_log_likelihood` of one online step (numpy, from :meth:`snapshot_for`):
+        the phases' ``moving (K,)``, the rest's density while sticking and resting."""
+        whitened = snapshot["whitening"] @ step.increment
+        states = moving[:, None].repeat(SUBSTATES, 1)
+        states[:, STICKING : RESTING + 1] = snapshot["constant"] - 0.5 * float(whitened @ whitened)
+        return states.reshape(-1)
+
+    @staticmethod
+    def numpy_state_terms(snapshot: dict, per_class):
+        """``(3 K,)`` :meth:`state_terms` of a term's ``(2 K,)`` classes (numpy, from :meth:`snapshot_for`)."""
+        return per_class[snapshot["classes"]]
+
+    @staticmethod
+    def numpy_joint_log_initial(snapshot: dict, log_initial):
+        """``(3 K,)`` :meth:`joint_log_initial` of the phases' ``(K,)`` (numpy)."""
+        return (log_initial[:, None] + snapshot["log_entry_all"]).reshape(-1)
+
+    @staticmethod
+    def numpy_joint_log_transition(snapshot: dict, log_transition):
+        """``(3 K, 3 K)`` :meth:`joint_log_transition` of the phases' ``(K, K)`` (numpy, from :meth:`snapshot_for`)."""
+        size = SUBSTATES * log_transition.shape[0]
+        return (log_transition[:, None, :, None] + snapshot["substates"]).reshape(size, size)
+
 
 def _log_map_probabilities(counts: Tensor) -> Tensor:
     """Log of the Dirichlet MAP ``(counts + PSEUDO_COUNT) / sum`` along the last dimension."""

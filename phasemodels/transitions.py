@@ -13,10 +13,16 @@ separable data finite and makes the prior independent of the features' units.
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.distributions import constraints
 
 from inference import fit_softmax_regression, softmax_log_probabilities
+
+from .components import Parameter, SiteMap, SiteScales, Snapshot, declared_arrays, normal_site
 
 
 def softmax_log_initial(initial_weights: Tensor, features: Tensor) -> Tensor:
@@ -31,6 +37,14 @@ def softmax_log_transition(transition_weights: Tensor, features: Tensor, allowed
     """
     flat = softmax_log_probabilities(features.reshape(-1, features.shape[-1]), transition_weights, allowed)
     return flat.reshape(*features.shape[:-1], *flat.shape[1:])
+
+
+def numpy_log_softmax(logits: np.ndarray) -> np.ndarray:
+    """Log softmax along the last axis of ``logits`` (numpy; rows of ``-inf`` only stay ``-inf``)."""
+    top = logits.max(-1, keepdims=True)  # array methods: numpy's functions add microseconds of dispatch
+    top[~np.isfinite(top)] = 0.0
+    shifted = logits - top
+    return shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
 
 
 class LogTransitionCache:
@@ -155,7 +169,81 @@ class SoftmaxTransitions(nn.Module):
         return -0.5 * (self.prior_precision * squares).sum()
 
     def num_free_parameters(self) -> int:
-        """(K - 1) D initial weights and D per allowed transition that is not a row's reference."""
+        """(K - 1) D initial weights and D per allowed transition that is not a row's reference
+        (not the count of the declarations: the references and the structural zeros are no freedom)."""
         k, d = self.num_phases, self.feature_dim
         return (k - 1) * d + (int(self.allowed.sum()) - k) * d
+
+    # -- the component protocol (phasemodels.components) ---------------------------------------
+
+    def parameter_declarations(self) -> tuple[Parameter, ...]:
+        """The allowed transitions, W0, W and the data-scaled L2 precision."""
+        k, d = self.num_phases, self.feature_dim
+        return (
+            Parameter("allowed", (k, k), constraints.boolean, "the possible transitions i -> j (ordered: j >= i)", False),
+            Parameter("initial_weights", (k, d), constraints.real, "W0[j]: the initial logits' weights, W0[0] the reference"),
+            Parameter("transition_weights", (k, k, d), constraints.real, "W[i, j]: the logits' weights, W[i, i] the reference"),
+            Parameter("prior_precision", (d,), constraints.nonnegative, "L2 precision of every feature's weights", False),
+        )
+
+    def snapshot(self) -> Snapshot:
+        """The declared buffers and ``logit_mask``, 0 where a transition is allowed and ``-inf`` elsewhere."""
+        arrays = declared_arrays(self)
+        return {**arrays, "logit_mask": np.where(arrays["allowed"], 0.0, -np.inf)}
+
+    @staticmethod
+    def numpy_log_initial(snapshot: Snapshot, phi: np.ndarray) -> np.ndarray:
+        """``(K,)`` :meth:`log_initial` of one sample's features ``phi (D,)`` (numpy, from :meth:`snapshot`)."""
+        return numpy_log_softmax(snapshot["initial_weights"] @ phi)
+
+    @staticmethod
+    def numpy_log_transition(snapshot: Snapshot, phi: np.ndarray) -> np.ndarray:
+        """``(K, K)`` :meth:`log_transition` driven by one sample's features ``phi (D,)`` (numpy)."""
+        return numpy_log_softmax(snapshot["transition_weights"] @ phi + snapshot["logit_mask"])
+
+    def pyro_sites(self) -> SiteMap:
+        """``initial_weights`` W0[1:] and ``transition_weights`` (the off-diagonal W[i, j]) times the
+        feature stds: the reference entries are zero (a shift of a softmax's logits changes nothing)."""
+        k, d, like, scale = self.num_phases, self.feature_dim, self.initial_weights, self._weight_prior_scale
+        sites = (normal_site("initial_weights", (k - 1, d), scale, like), normal_site("transition_weights", (k, k - 1, d), scale, like))
+        determines = {"initial_weights": constraints.real, "transition_weights": constraints.real}
+        return SiteMap(sites, determines, _weight_sites, _weights_from_sites)
+
+    def _weight_prior_scale(self) -> float:
+        """The weight sites' prior std: EM's L2 prior on standardised features."""
+        return 1.0 / math.sqrt(self.l2)
+
+
+def _weight_sites(parameters: dict[str, Tensor], scales: SiteScales) -> dict[str, Tensor]:
+    """The values of :meth:`SoftmaxTransitions.pyro_sites`: the weights shifted so that the references are zero."""
+    initial_weights, transition_weights = parameters["initial_weights"], parameters["transition_weights"]
+    k = transition_weights.shape[0]
+    initial = initial_weights - initial_weights[:1]
+    diagonal = transition_weights[torch.arange(k), torch.arange(k)]
+    transition = transition_weights - diagonal[:, None, :]
+    off_diagonal = ~torch.eye(k, dtype=torch.bool, device=transition.device)
+    return {
+        "initial_weights": initial[1:] * scales.feature_scale,
+        "transition_weights": transition[off_diagonal].reshape(k, k - 1, -1) * scales.feature_scale,
+    }
+
+
+def _weights_from_sites(sites: dict[str, Tensor], scales: SiteScales) -> dict[str, Tensor]:
+    """W0 and W from the values of :meth:`SoftmaxTransitions.pyro_sites`."""
+    initial = sites["initial_weights"] / scales.feature_scale
+    transition = sites["transition_weights"] / scales.feature_scale
+    return {
+        "initial_weights": torch.cat([torch.zeros_like(initial[:1]), initial], 0),
+        "transition_weights": _insert_diagonal_zeros(transition),
+    }
+
+
+def _insert_diagonal_zeros(off_diagonal: Tensor) -> Tensor:
+    """``(K, K, D)`` from the off-diagonal entries ``(K, K - 1, D)`` (row i without column i)."""
+    k = off_diagonal.shape[-3]
+    padded = torch.cat([off_diagonal, torch.zeros_like(off_diagonal[:, :1])], -2)  # column K - 1 is the zero
+    rows = torch.arange(k, device=off_diagonal.device)[:, None]
+    cols = torch.arange(k, device=off_diagonal.device)[None, :]
+    index = torch.where(cols < rows, cols, torch.where(cols == rows, k - 1, cols - 1))
+    return padded[rows, index]
 

@@ -40,10 +40,29 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.distributions import constraints
 
 from inference import linear_gaussian_log_prior, weighted_linear_regression
+
+from .components import (
+    OFFSET_PRIOR_SCALE,
+    OnlineStep,
+    Parameter,
+    SiteMap,
+    SiteScales,
+    Snapshot,
+    cholesky_constraint,
+    covariance_site_values,
+    covariance_sites,
+    declared_arrays,
+    free_parameter_count,
+    normal_site,
+    scale_tril_from_sites,
+    to_numpy,
+)
 
 
 def contact_coordinates(wrench: Tensor, force_scale: float = 1.0, torque_scale: float = 0.1) -> tuple[Tensor, Tensor]:
@@ -61,6 +80,21 @@ def contact_coordinates(wrench: Tensor, force_scale: float = 1.0, torque_scale: 
         parts.append(vector * ratio)
         log_jacobian = log_jacobian - torch.log1p(magnitude / scale)[..., 0] + (vector.shape[-1] - 1) * ratio.log()[..., 0]
     return torch.cat(parts, -1), log_jacobian
+
+
+def numpy_contact_coordinates(wrench: np.ndarray, force_scale: float, torque_scale: float) -> tuple[np.ndarray, float]:
+    """:func:`contact_coordinates` of one wrench ``(w,)`` in numpy: ``c(w)`` and ``log |det dc/dw|``."""
+    parts, log_jacobian = [], 0.0
+    for start, scale in ((0, force_scale), (3, torque_scale)):
+        vector = wrench[start : start + 3]
+        if vector.shape[0] == 0:
+            continue
+        magnitude = math.sqrt(float(vector @ vector))
+        compressed = scale * math.log1p(magnitude / scale)
+        ratio = compressed / magnitude if magnitude > 0 else 1.0
+        parts.append(vector * ratio)
+        log_jacobian += -math.log1p(magnitude / scale) + (vector.shape[0] - 1) * math.log(ratio)
+    return np.concatenate(parts), log_jacobian
 
 
 def check_dof(dof: float | None) -> float | None:
@@ -185,8 +219,54 @@ class WrenchObservation(nn.Module):
 
     def num_free_parameters(self) -> int:
         """A mean and a symmetric covariance per phase."""
-        w = self.wrench_dim
-        return self.num_phases * (w + w * (w + 1) // 2)
+        return free_parameter_count(self.parameter_declarations())
+
+    # -- the component protocol (phasemodels.components) ---------------------------------------
+
+    def parameter_declarations(self) -> tuple[Parameter, ...]:
+        """mu_k, Lambda_k's Cholesky factor (its eigenvalues floored by ``min_std``) and the covariance floor."""
+        k, w = self.num_phases, self.wrench_dim
+        return (
+            Parameter("mean", (k, w), constraints.real, "mu_k, in contact coordinates"),
+            Parameter("scale_tril", (k, w, w), cholesky_constraint(self.min_std), "the Cholesky factor of Lambda_k"),
+            Parameter("prior_scale", (w, w), constraints.positive_semidefinite, "inverse-Wishart scale of Lambda_k", False),
+        )
+
+    def snapshot(self) -> Snapshot:
+        """The declared buffers; ``whitening`` L_k^-1, ``whitened_mean`` L_k^-1 mu_k, the normaliser
+        ``constant`` and the contact coordinates' scales."""
+        eye = torch.eye(self.wrench_dim, dtype=self.mean.dtype, device=self.mean.device)
+        whitening = torch.linalg.solve_triangular(self.scale_tril, eye.expand_as(self.scale_tril), upper=False)
+        log_det = self.scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        normaliser = self.whitened_log_density(self.mean.new_zeros(()))  # the standard density at the centre
+        return {
+            **declared_arrays(self),
+            "whitening": to_numpy(whitening),
+            "whitened_mean": to_numpy((whitening @ self.mean[..., None])[..., 0]),
+            "constant": to_numpy(normaliser - log_det),
+            "force_scale": self.force_scale,
+            "torque_scale": self.torque_scale,
+        }
+
+    @classmethod
+    def numpy_log_density(cls, snapshot: Snapshot, step: OnlineStep) -> np.ndarray:
+        """``(K,)`` :meth:`log_likelihood` of one online step's wrench (numpy, from :meth:`snapshot`)."""
+        coordinates, log_jacobian = numpy_contact_coordinates(step.wrench, snapshot["force_scale"], snapshot["torque_scale"])
+        whitened = snapshot["whitening"] @ coordinates - snapshot["whitened_mean"]
+        return cls.numpy_exponent(snapshot, (whitened * whitened).sum(-1)) + (snapshot["constant"] + log_jacobian)
+
+    @staticmethod
+    def numpy_exponent(snapshot: Snapshot, squares: np.ndarray) -> np.ndarray:
+        """The Gaussian's log density at squared whitened distances ``squares``, less its normaliser."""
+        return -0.5 * squares
+
+    def pyro_sites(self) -> SiteMap:
+        """``wrench_mean`` (mu_k centred and in wrench stds) and ``wrench_noise_*`` (Lambda_k in
+        wrench stds). They express no eigenvalue floor: with ``min_std`` the Pyro model refuses
+        the term."""
+        k, w, like = self.num_phases, self.wrench_dim, self.mean
+        sites = (normal_site("wrench_mean", (k, w), lambda: OFFSET_PRIOR_SCALE, like), *covariance_sites("wrench_noise", (k,), w, like))
+        return SiteMap(sites, {"mean": constraints.real, "scale_tril": constraints.lower_cholesky}, _wrench_sites, _wrench_from_sites)
 
 
 class StudentTWrenchObservation(WrenchObservation):
@@ -224,3 +304,28 @@ class StudentTWrenchObservation(WrenchObservation):
         if self.starting:
             return coordinates.new_ones(coordinates.shape[0], self.num_phases)
         return (self.dof + self.wrench_dim) / (self.dof + self.squared_distances(coordinates))
+
+    def snapshot(self) -> Snapshot:
+        """:meth:`WrenchObservation.snapshot` with the degrees of freedom ``dof`` and the exponent's ``power`` (nu + w) / 2."""
+        return {**super().snapshot(), "dof": self.dof, "power": 0.5 * (self.dof + self.wrench_dim)}
+
+    @staticmethod
+    def numpy_exponent(snapshot: Snapshot, squares: np.ndarray) -> np.ndarray:
+        """The standard t's log density at squared whitened distances ``squares``, less its normaliser."""
+        return -snapshot["power"] * np.log1p(squares / snapshot["dof"])
+
+
+def _wrench_sites(parameters: dict[str, Tensor], scales: SiteScales) -> dict[str, Tensor]:
+    """The values of :meth:`WrenchObservation.pyro_sites` for mu_k and Lambda_k's factor."""
+    return {
+        "wrench_mean": (parameters["mean"] - scales.wrench_mean) / scales.wrench_scale,
+        **covariance_site_values("wrench_noise", parameters["scale_tril"], scales.wrench_scale),
+    }
+
+
+def _wrench_from_sites(sites: dict[str, Tensor], scales: SiteScales) -> dict[str, Tensor]:
+    """mu_k and Lambda_k's factor from the values of :meth:`WrenchObservation.pyro_sites`."""
+    return {
+        "mean": scales.wrench_mean + scales.wrench_scale * sites["wrench_mean"],
+        "scale_tril": scale_tril_from_sites("wrench_noise", sites, scales.wrench_scale),
+    }

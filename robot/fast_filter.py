@@ -3,62 +3,60 @@
 The torch filter spends most of a control tick in the overhead of some forty tiny
 tensor operations (building the step tensors three times per update, the mirror,
 the wrench term, the dynamics, the softmax). This class computes the same
-recursion with the same formulas on numpy arrays copied from the model once:
+recursion with the same formulas on numpy arrays that the model's components
+copy once (their :meth:`~phasemodels.components.Component.snapshot`), evaluated by
+the components' own numpy densities (see :mod:`phasemodels.components`):
 
-* dynamics ``log N(s_{t+1} - s_t; (A_k - I) s_t + C_k l_t + B_k [w_t, 1], Sigma_k)``, with the
-  earlier increments ``l_t`` of dynamics of order above 1,
-* the optional wrench term ``log N(c(w_t); mu_k, Lambda_k) + log |dc/dw|``,
-* input-driven softmax transitions (with the ``ordered`` mask),
-* the optional mirror of every step about the goal,
-* the optional sticking and resting sub-states (:mod:`phasemodels.sticking`), filtered
-  on the model's states and reported in phases,
+* every emission term's ``numpy_log_density`` of a step (the dynamics' and any other
+  term observed with the next sample; the wrench term, observed at the step's first
+  sample, before the step),
+* the transitions' ``numpy_log_initial`` and ``numpy_log_transition`` (input-driven softmax),
+* the optional sticking and resting sub-states' ``numpy_joint_*`` maps onto the model's
+  states (:mod:`phasemodels.sticking`), filtered on those states and reported in phases,
 
-and it is tested against :class:`inference.PhaseFilter` to 1e-10. It takes a
-snapshot of the parameters: build a new one after refitting. Models it does not
-know (a custom feature function, other emission terms) raise ``ValueError``; use
-:class:`inference.PhaseFilter` for those.
+with the model's own steps around them (the optional mirror of every step about the
+goal, the earlier increments of dynamics of order above 1, the transition features).
+It is tested against :class:`inference.PhaseFilter` to 1e-10. It takes a snapshot of
+the parameters: build a new one after refitting. Models it does not know (a custom
+feature function, an emission term without a numpy density, a minimum phase
+duration) raise ``ValueError``; use :class:`inference.PhaseFilter` for those.
 """
 
 from __future__ import annotations
 
-import math
-from typing import NamedTuple
+import functools
+from typing import Callable
 
 import numpy as np
 
-from phasemodels.sticking import MOVING
+from phasemodels.components import OnlineStep, to_numpy
 
 __all__ = ["FastPhaseFilter"]
 
-_FEATURES = ("force", "state", "force+state", "none")
-
-
-def _log_softmax(logits: np.ndarray) -> np.ndarray:
-    top = np.max(logits, axis=-1, keepdims=True)
-    top = np.where(np.isfinite(top), top, 0.0)
-    shifted = logits - top
-    return shifted - np.log(np.sum(np.exp(shifted), axis=-1, keepdims=True))
+# The transition features phi(z_t) of the built-in feature functions, before their constant.
+_FEATURE_PARTS: dict[str, Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, ...]]] = {
+    "force": lambda state, force, goal: (force,),
+    "state": lambda state, force, goal: (state - goal,),
+    "force+state": lambda state, force, goal: (force, state - goal),
+    "none": lambda state, force, goal: (),
+}
+_FEATURES = tuple(_FEATURE_PARTS)
+_ONE = np.ones(1)
+_NO_LAGS = np.zeros(0)
 
 
 def _logsumexp(values: np.ndarray, axis: int) -> np.ndarray:
-    top = np.max(values, axis=axis, keepdims=True)
-    top = np.where(np.isfinite(top), top, 0.0)
-    return np.squeeze(top, axis) + np.log(np.sum(np.exp(values - top), axis=axis))
+    top = values.max(axis, keepdims=True)  # array methods: numpy's functions add microseconds of dispatch
+    top[~np.isfinite(top)] = 0.0
+    return np.log(np.exp(values - top).sum(axis)) + top.squeeze(axis)
 
 
-class _Sticking(NamedTuple):
-    """A snapshot of the model's sticking sub-states (:mod:`phasemodels.sticking`)."""
-
-    whiten: np.ndarray  # (m, m) inverse Cholesky factor of Sigma_rest
-    constant: float  # the rest density's normaliser
-    per_phase: int  # S, sub-states per phase
-    log_entry: np.ndarray  # (S,) log E
-    substates: np.ndarray  # (K, S, K, S) the sub-state part of every state transition
-    classes: np.ndarray  # (K S,) the wrench class of every state
-
-
-def _numpy(tensor) -> np.ndarray:
-    return tensor.detach().cpu().numpy().astype(np.float64)
+def _numpy_density(component) -> Callable[[OnlineStep], np.ndarray]:
+    """An emission term's numpy log density of one step, bound to the term's snapshot."""
+    density = getattr(type(component), "numpy_log_density", None)
+    if density is None:
+        raise ValueError(f"model: the fast filter knows no numpy density of {type(component).__name__}; use inference.PhaseFilter")
+    return functools.partial(density, component.snapshot())
 
 
 class FastPhaseFilter:
@@ -66,72 +64,33 @@ class FastPhaseFilter:
 
     Args:
         model: a fitted :class:`phasemodels.InputDrivenARHMM` with built-in transition
-            features, its dynamics and optionally its wrench observation term.
+            features and emission terms that have numpy densities.
     """
 
     def __init__(self, model):
-        import torch
-
-        from phasemodels.dynamics import LinearGaussianDynamics
-        from phasemodels.sticking import WRENCH_CLASSES
-        from phasemodels.wrench_observation import StudentTWrenchObservation, WrenchObservation
-
         if not getattr(model, "is_built", False):
             raise ValueError("model: the fast filter needs a fitted model")
         if model.features.name not in _FEATURES:
             raise ValueError(f"model: the fast filter knows the features {_FEATURES}, not {model.features.name!r}")
         if getattr(model, "min_duration", 1) != 1:
             raise ValueError("model: the fast filter has no minimum phase duration; use inference.PhaseFilter")
-        kinds = [type(component) for component in model.emissions]
-        wrench_terms = ([], [WrenchObservation], [StudentTWrenchObservation])
-        if kinds[:1] != [LinearGaussianDynamics] or kinds[1:] not in wrench_terms:
-            raise ValueError(f"model: the fast filter knows dynamics and the wrench term, not {kinds}")
-        dynamics = model.dynamics
         self.num_states = model.n_phases
         self.features = model.features.name
-        self.goal = _numpy(model.goal)
-        eye = np.eye(dynamics.state_dim)
-        self._drift = _numpy(dynamics.transition_matrix) - eye  # (K, m, m)
-        self._input = _numpy(dynamics.input_matrix)  # (K, m, w + 1)
-        self._lag = _numpy(dynamics.lag_matrix) if dynamics.order > 1 else None  # (K, m, (p - 1) m)
-        self._order = dynamics.order
-        scale = _numpy(dynamics.scale_tril)
-        self._whiten = np.linalg.inv(scale)
-        self._dynamics_constant = -np.log(np.diagonal(scale, axis1=1, axis2=2)).sum(-1) - 0.5 * dynamics.state_dim * math.log(2 * math.pi)
-        self._wrench = None
-        if len(model.emissions) == 2:
-            term = model.emissions[1]
-            wrench_scale, w, dof = _numpy(term.scale_tril), term.wrench_dim, term.dof
-            constant = -np.log(np.diagonal(wrench_scale, axis1=1, axis2=2)).sum(-1)
-            if dof is None:
-                constant = constant - 0.5 * w * math.log(2 * math.pi)
-            else:  # the Student t's normaliser
-                constant = constant + math.lgamma(0.5 * (dof + w)) - math.lgamma(0.5 * dof) - 0.5 * w * math.log(dof * math.pi)
-            self._wrench = (_numpy(term.mean), np.linalg.inv(wrench_scale), constant, term.force_scale, term.torque_scale, dof)
-        transitions = model.transitions
-        self._initial_weights = _numpy(transitions.initial_weights)  # (K, D)
-        self._transition_weights = _numpy(transitions.transition_weights)  # (K, K, D)
-        self._allowed = transitions.allowed.cpu().numpy().astype(bool)
-        self._sticking = None
+        self._feature_parts = _FEATURE_PARTS[self.features]
+        self.goal = to_numpy(model.goal)
+        self._order = model.online_history
+        # As the model's online densities: the dynamics (the first term) joined with the
+        # sub-states, the other terms of the next sample, the terms of the step's first sample.
+        self._dynamics = _numpy_density(model.emissions[0])
+        self._late = [_numpy_density(term) for term in model.emissions[1:] if not term.observed_early]
+        self._early = [_numpy_density(term) for term in model.emissions if term.observed_early]
+        transitions, snapshot = model.transitions, model.transitions.snapshot()
+        self._log_initial = functools.partial(type(transitions).numpy_log_initial, snapshot)
+        self._log_transition = functools.partial(type(transitions).numpy_log_transition, snapshot)
+        self._chain, self._substates = None, None
         if model.sticking:
-            stick = model.sticking_state
-            rest_scale = _numpy(stick.scale_tril)
-            rest_constant = -np.log(np.diagonal(rest_scale)).sum() - 0.5 * dynamics.state_dim * math.log(2 * math.pi)
-            # The emission class of every state (3 k + z), through the model's own map.
-            classes = stick.state_terms(torch.arange(WRENCH_CLASSES * model.n_phases, dtype=torch.float64)).long().numpy()
-            k, log_stay, log_entry = model.n_phases, _numpy(stick.log_stay), _numpy(stick.log_entry_all)
-            within = np.eye(k, dtype=bool)[:, None, :, None]
-            self._sticking = _Sticking(
-                whiten=np.linalg.inv(rest_scale),
-                constant=rest_constant,
-                per_phase=log_stay.shape[0],
-                log_entry=log_entry,
-                substates=np.where(within, log_stay[None, :, None, :], log_entry),  # (K, S, K, S)
-                classes=classes,
-            )
-        self._mirror = None
-        if model.mirror is not None:
-            self._mirror = (model.mirror_axis, model.state_flips.cpu().numpy(), model.wrench_flips.cpu().numpy())
+            self._chain, self._substates = model.sticking_state.snapshot_for(model.n_phases), type(model.sticking_state)
+        self._mirror = None if model.mirror is None else model.step_transform.numpy()
         self.reset()
 
     def reset(self) -> None:
@@ -146,21 +105,18 @@ class FastPhaseFilter:
     def update(self, state, wrench) -> np.ndarray:
         """Take one sample and return the predictive ``(K,)`` probabilities (numpy)."""
         state, wrench = np.asarray(state, dtype=np.float64), np.asarray(wrench, dtype=np.float64)
-        current, force, _ = self._step(state, wrench, state)
-        phi = self._phi(current, force)
+        sample = self._step(state, wrench, state, _NO_LAGS)  # what the new sample reveals before its step
+        phi = self._phi(sample.state, sample.wrench)
         if self._previous is None:
-            log_predicted = self._joint_initial(_log_softmax(self._initial_weights @ phi))
+            log_predicted = self._joint_initial(self._log_initial(phi))
         else:
             previous_state, previous_wrench = self._previous
-            late = self._joint_dynamics(*self._step(previous_state, previous_wrench, state), self._lags())
-            joint = self._log_predicted + late
+            joint = self._log_predicted + self._late_terms(self._step(previous_state, previous_wrench, state, self._lags()))
             evidence = _logsumexp(joint, 0)
             self._log_filtered = joint - evidence
             self.log_likelihood += float(evidence)
-            log_transition = _log_softmax(np.where(self._allowed, self._transition_weights @ phi, -np.inf))
-            log_predicted = _logsumexp(self._log_filtered[:, None] + self._joint_transition(log_transition), 0)
-        early = self._joint_wrench(force) if self._wrench is not None else np.zeros_like(log_predicted)
-        joint = log_predicted + early
+            log_predicted = _logsumexp(self._log_filtered[:, None] + self._joint_transition(self._log_transition(phi)), 0)
+        joint = log_predicted + self._early_terms(sample)
         evidence = _logsumexp(joint, 0)
         self._log_predicted = joint - evidence
         self.log_likelihood += float(evidence)
@@ -184,84 +140,52 @@ class FastPhaseFilter:
     # With sticking the recursion runs on the 3K states (k, z) and reports phases.
 
     def _phases(self, probabilities: np.ndarray) -> np.ndarray:
-        return probabilities if self._sticking is None else probabilities.reshape(self.num_states, -1).sum(-1)
+        return probabilities if self._chain is None else probabilities.reshape(self.num_states, -1).sum(-1)
 
     def _joint_initial(self, log_initial: np.ndarray) -> np.ndarray:
-        if self._sticking is None:
-            return log_initial
-        return (log_initial[:, None] + self._sticking.log_entry).reshape(-1)
+        return log_initial if self._chain is None else self._substates.numpy_joint_log_initial(self._chain, log_initial)
 
     def _joint_transition(self, log_transition: np.ndarray) -> np.ndarray:
-        if self._sticking is None:
-            return log_transition
-        size = self._sticking.per_phase * self.num_states
-        return (log_transition[:, None, :, None] + self._sticking.substates).reshape(size, size)
+        return log_transition if self._chain is None else self._substates.numpy_joint_log_transition(self._chain, log_transition)
 
-    def _joint_dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray, lags) -> np.ndarray:
-        moving = self._dynamics(current, force, increment, lags)
-        if self._sticking is None:
-            return moving
-        sticking = self._sticking
-        whitened = sticking.whiten @ increment
-        states = np.full((self.num_states, sticking.per_phase), -0.5 * float(whitened @ whitened) + sticking.constant)
-        states[:, MOVING] = moving  # every other sub-state is at rest
-        return states.reshape(-1)
+    def _state_terms(self, per_class: np.ndarray) -> np.ndarray:
+        """A term other than the dynamics over the model's states."""
+        return per_class if self._chain is None else self._substates.numpy_state_terms(self._chain, per_class)
 
-    def _joint_wrench(self, force: np.ndarray) -> np.ndarray:
-        term = self._wrench_term(force)
-        return term if self._sticking is None else term[self._sticking.classes]
+    def _late_terms(self, step: OnlineStep) -> np.ndarray:
+        """The log density of what ``step`` reveals with its next sample, over the model's states."""
+        moving = self._dynamics(step)
+        joint = moving if self._chain is None else self._substates.numpy_joint_log_likelihood(self._chain, moving, step)
+        for term in self._late:
+            joint = joint + self._state_terms(term(step))
+        return joint
 
-    def _step(self, current: np.ndarray, force: np.ndarray, following: np.ndarray):
+    def _early_terms(self, sample: OnlineStep) -> np.ndarray | float:
+        """The log density of what a new sample reveals before its step (0 without such terms)."""
+        total = 0.0
+        for term in self._early:
+            total = total + self._state_terms(term(sample))
+        return total
+
+    def _step(self, current: np.ndarray, force: np.ndarray, following: np.ndarray, lags: np.ndarray) -> OnlineStep:
         """The step ``current -> following`` driven by ``force``, mirrored like the model does."""
         if self._mirror is None:
-            return current, force, following - current
-        state_factor, wrench_factor = self._reflection(current)
+            return OnlineStep(current, force, following - current, lags)
+        state_factor, wrench_factor = self._mirror.factors(current, self.goal)  # the model's own formula
         mirrored_current = self.goal + (current - self.goal) * state_factor
-        mirrored_following = self.goal + (following - self.goal) * state_factor
-        return mirrored_current, force * wrench_factor, mirrored_following - mirrored_current
+        return OnlineStep(mirrored_current, force * wrench_factor, (following - current) * state_factor, lags)
 
-    def _reflection(self, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The mirror's per-component signs of state and wrench vectors for the step from ``current``."""
-        axis, state_flips, wrench_flips = self._mirror
-        sign = 1.0 if self.goal[axis] - current[axis] >= 0 else -1.0
-        return np.where(state_flips, sign, 1.0), np.where(wrench_flips, sign, 1.0)
-
-    def _lags(self) -> np.ndarray | None:
+    def _lags(self) -> np.ndarray:
         """The increments before the step from the previous state, the latest first, mirrored with
-        that step (the first state repeated before a run's start), or None for first-order dynamics."""
-        if self._lag is None:
-            return None
+        that step (the first state repeated before a run's start); empty for first-order dynamics."""
+        if self._order == 1:
+            return _NO_LAGS
         states = self._states
         lags = np.concatenate([states[-j] - states[-j - 1] for j in range(1, self._order)])
         if self._mirror is None:
             return lags
-        return lags * np.tile(self._reflection(states[-1])[0], self._order - 1)
+        return lags * np.tile(self._mirror.factors(states[-1], self.goal)[0], self._order - 1)
 
     def _phi(self, state: np.ndarray, force: np.ndarray) -> np.ndarray:
-        parts = {"force": [force], "state": [state - self.goal], "force+state": [force, state - self.goal], "none": []}
-        return np.concatenate(parts[self.features] + [np.ones(1)])
-
-    def _dynamics(self, current: np.ndarray, force: np.ndarray, increment: np.ndarray, lags) -> np.ndarray:
-        inputs = np.concatenate([force, np.ones(1)])
-        residual = increment - self._drift @ current - self._input @ inputs  # (K, m)
-        if lags is not None:
-            residual = residual - self._lag @ lags
-        whitened = (self._whiten @ residual[:, :, None])[:, :, 0]
-        return -0.5 * np.sum(whitened * whitened, -1) + self._dynamics_constant
-
-    def _wrench_term(self, force: np.ndarray) -> np.ndarray:
-        mean, whiten, constant, force_scale, torque_scale, dof = self._wrench
-        parts, log_jacobian = [], 0.0
-        for start, scale in ((0, force_scale), (3, torque_scale)):
-            vector = force[start : start + 3]
-            if vector.shape[0] == 0:
-                continue
-            magnitude = float(np.linalg.norm(vector))
-            compressed = scale * math.log1p(magnitude / scale)
-            ratio = compressed / magnitude if magnitude > 0 else 1.0
-            parts.append(vector * ratio)
-            log_jacobian += -math.log1p(magnitude / scale) + (vector.shape[0] - 1) * math.log(ratio)
-        whitened = (whiten @ (np.concatenate(parts) - mean)[:, :, None])[:, :, 0]
-        squared = np.sum(whitened * whitened, -1)
-        exponent = -0.5 * squared if dof is None else -0.5 * (dof + mean.shape[-1]) * np.log1p(squared / dof)
-        return exponent + constant + log_jacobian
+        """The transition features of one sample, the constant last."""
+        return np.concatenate((*self._feature_parts(state, force, self.goal), _ONE))
