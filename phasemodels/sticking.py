@@ -54,6 +54,7 @@ from torch import Tensor, nn
 
 from inference import kmeans, linear_gaussian_log_prior
 
+from .components import Parameter, Snapshot, declared_arrays, log_simplex, to_numpy
 from .demonstration import FORCE_NAMES, POSITION_NAMES, ROTATION_NAMES, TORQUE_NAMES
 from .dynamics import increment_floor
 
@@ -202,10 +203,8 @@ class StickingSubstate(nn.Module):
 
     # -- the component protocol (phasemodels.components) ---------------------------------------
 
-    def parameter_declarations(self) -> tuple:
+    def parameter_declarations(self) -> tuple[Parameter, ...]:
         """Sigma_rest's Cholesky factor, the free rows of Q and E (log probabilities), the bound B and the floor."""
-        from .components import Parameter, log_simplex
-
         m, constraints = self.state_dim, torch.distributions.constraints
         return (
             Parameter("scale_tril", (m, m), constraints.lower_cholesky, "Sigma_rest's Cholesky factor (Sigma_rest <= B)"),
@@ -216,10 +215,8 @@ class StickingSubstate(nn.Module):
             Parameter("prior_scale", (m, m), constraints.positive_semidefinite, "inverse-Wishart scale of Sigma_rest", False),
         )
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> Snapshot:
         """The declared buffers, the rest density's ``whitening`` and ``constant``, log Q and log E over all sub-states."""
-        from .components import declared_arrays, to_numpy
-
         eye = torch.eye(self.state_dim, dtype=self.scale_tril.dtype, device=self.scale_tril.device)
         whitening = torch.linalg.solve_triangular(self.scale_tril, eye, upper=False)
         constant = -self.scale_tril.diagonal().log().sum() - 0.5 * self.state_dim * math.log(2 * math.pi)
@@ -231,12 +228,10 @@ class StickingSubstate(nn.Module):
             "log_entry_all": to_numpy(self.log_entry_all),
         }
 
-    def snapshot_for(self, num_phases: int) -> dict:
+    def snapshot_for(self, num_phases: int) -> Snapshot:
         """:meth:`snapshot` with the constants of the 3 K states of ``num_phases`` phases: ``substates``
         ``(K, 3, K, 3)``, the sub-state part of every state transition, and ``classes`` ``(3 K,)``, the
         emission class of every state (both through the torch maps)."""
-        from .components import to_numpy
-
         zeros = torch.zeros(num_phases, num_phases, dtype=self.log_entry.dtype, device=self.log_entry.device)
         substates = self.joint_log_transition(zeros).reshape(num_phases, SUBSTATES, num_phases, SUBSTATES)
         classes = self.state_terms(torch.arange(WRENCH_CLASSES * num_phases, device=self.log_entry.device))
