@@ -31,7 +31,7 @@ from .sticking import (
 from .steps import StepTransform
 from .symmetry import flip_mask
 from .transitions import LogTransitionCache, SoftmaxTransitions
-from .wrench_observation import StudentTWrenchObservation, WrenchObservation, contact_coordinates
+from .wrench_observation import WrenchObservation, contact_coordinates, wrench_observation_from_config
 
 
 @dataclass(frozen=True)
@@ -190,12 +190,7 @@ class InputDrivenARHMM(nn.Module):
         dynamics = LinearGaussianDynamics(self.n_phases, m, w, self.ridge, self.covariance_floor, self.dtype, self.dynamics_order)
         self.emissions = nn.ModuleList([dynamics])
         if self.wrench_observation:
-            classes, floor, spread = self._num_classes, self.covariance_floor, self.wrench_min_std
-            if self.wrench_dof is None:
-                observation = WrenchObservation(classes, w, floor, self.dtype, min_std=spread)
-            else:
-                observation = StudentTWrenchObservation(classes, w, floor, self.dtype, self.wrench_dof, min_std=spread)
-            self.emissions.append(observation)
+            self.emissions.append(wrench_observation_from_config(self._num_classes, w, self.config, self.dtype))
         self.transitions = SoftmaxTransitions(self.n_phases, feature_dim, self.l2, self.dtype, ordered=self.ordered)
         if self.sticking:
             self.sticking_state = StickingSubstate(m, self.covariance_floor, self.dtype)

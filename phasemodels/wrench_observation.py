@@ -106,6 +106,15 @@ def check_dof(dof: float | None) -> float | None:
     return float(dof)
 
 
+def wrench_observation_from_config(num_classes: int, wrench_dim: int, config, dtype: torch.dtype) -> "WrenchObservation":
+    """The wrench term a :class:`~phasemodels.config.ModelConfig` asks for: a Gaussian, or a Student t
+    with ``wrench_dof``, floored by ``covariance_floor`` and ``wrench_min_std``."""
+    options = dict(min_std=config.wrench_min_std)
+    if config.wrench_dof is None:
+        return WrenchObservation(num_classes, wrench_dim, config.covariance_floor, dtype, **options)
+    return StudentTWrenchObservation(num_classes, wrench_dim, config.covariance_floor, dtype, config.wrench_dof, **options)
+
+
 class WrenchObservation(nn.Module):
     """Per-phase Gaussian over the wrench's contact coordinates, with a closed-form MAP M-step.
 
