@@ -35,6 +35,17 @@ pytestmark = pytest.mark.slow
 
 START_OFFSET = np.array([0.01, -0.01, 0.005])  # a start the demonstrations never had
 START = Valley.default_start("left") + START_OFFSET
+# The fake steps the plant inside its 10 ms cycles. At the simulator's default 1 ms physics
+# step a control period costs 5-8 ms of torch calls here, so on a slower or busier machine the
+# fake overran most cycles and applied no command in them: what was tested was the harness,
+# not the client. At 2.5 ms (stable: the contact's omega dt is 0.4) a period costs a third of
+# that, and the simulator's own run still reaches the goal after ~3 s.
+PHYSICS_PERIOD = 2.5e-3
+
+
+def valley(time_limit: float = 20.0) -> Valley:
+    """The plant of every run here: the valley from START, its sensor's noise seeded."""
+    return Valley(START, seed=3, time_limit=time_limit, physics_period=PHYSICS_PERIOD)
 
 
 @pytest.fixture(scope="module")
@@ -134,16 +145,16 @@ def test_valley_reproduction_over_fri_reaches_the_goal_with_default_options(lear
     model, extras = learned
     if faults == Faults():  # the start is one the simulator's own run reaches the goal from
         primitives = primitives_from_dict(extras["primitives"])
-        assert robot.Sequencer(model, primitives, Valley(START, seed=3), SafetyLimits(max_time=8.0)).run().success
+        assert robot.Sequencer(model, primitives, valley(), SafetyLimits(max_time=8.0)).run().success
 
-    plant = Valley(START, seed=3, time_limit=20.0)
+    plant = valley()
     process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant, faults=faults)
     assert process.returncode == EXIT_STATUS["last phase"] == 0, stdout + stderr
     assert "last phase ended" in stdout and plant.success()
     # Commands answer only intact measurements: every corrupted one was rejected.
     assert fake.stats.foreign == 0 and all(record.answers_intact for record in fake.commands)
     run = pd.read_csv(tmp_path / "run.csv")
-    assert 1.5 < run["time"].iloc[-1] < 8.0  # the simulator reaches the goal after ~3 s
+    assert 1.5 < run["time"].iloc[-1] < 8.0, fake.stats  # the simulator reaches the goal after ~3 s
     if faults == Faults():  # the last command holds (the lossy link may drop that one)
         assert not fake.commands[-1].command.add_tcp_ft.any()
 
@@ -155,7 +166,7 @@ def test_a_forger_replaying_measurements_is_ignored_and_never_answered(model_fil
         forgers.append(Replayer(address, host="127.0.0.2"))
         return forgers[0]
 
-    plant = Valley(START, seed=3, time_limit=20.0)
+    plant = valley()
     process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant, listeners=[forger])
     try:
         assert process.returncode == 0, stdout + stderr
@@ -168,7 +179,7 @@ def test_a_forger_replaying_measurements_is_ignored_and_never_answered(model_fil
 
 
 def test_an_implausible_pose_is_answered_by_a_hold_at_the_last_plausible_frame(model_file, tmp_path):
-    plant = Tampered(Valley(START, seed=3, time_limit=20.0), cycle=60)
+    plant = Tampered(valley(), cycle=60)
     process, stdout, stderr, fake, _ = reproduce(model_file, tmp_path / "run.csv", plant)
     assert process.returncode == EXIT_STATUS["safety"] == 1, stdout + stderr
     assert "workspace limit" in stdout
@@ -184,7 +195,7 @@ def test_an_implausible_pose_is_answered_by_a_hold_at_the_last_plausible_frame(m
 
 
 def test_silence_ends_the_run_with_its_status_within_one_and_a_half_timeouts(model_file, tmp_path):
-    plant = Valley(START, seed=3, time_limit=20.0)
+    plant = valley()
 
     def fall_silent(process, fake):
         # 1 s of the task, which takes about 3 s of the plant's cycles to reach its end: silent mid-run
@@ -202,7 +213,7 @@ def test_silence_ends_the_run_with_its_status_within_one_and_a_half_timeouts(mod
 
 @pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
 def test_a_signal_holds_writes_the_run_log_and_exits_with_its_status(model_file, tmp_path, name):
-    plant = Valley(START, seed=3, time_limit=20.0)
+    plant = valley()
 
     def interrupt(process, fake):
         wait_for(lambda: sum(record.applied and record.command.add_tcp_ft.any() for record in list(fake.commands)) >= 30)
