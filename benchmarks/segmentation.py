@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from experiments.evaluation import bic_choice, evaluate_task, task_phases
+from experiments.evaluation import bic_choice, evaluate_seeds, task_phases
 from robot.sim.model_options import task_options
 
 
@@ -28,7 +28,7 @@ def main() -> None:
     for task in args.tasks:
         for name, options in (("paper", {"preset": "paper"}), ("identifiable", task_options(task))):
             start = time.perf_counter()
-            runs = [evaluate_task(task, seed, options) for seed in range(args.seeds)]
+            runs = evaluate_seeds(task, range(args.seeds), options)
             entry = {key: {"mean": float(np.mean([r[key] for r in runs])), "min": float(np.min([r[key] for r in runs])),
                            "max": float(np.max([r[key] for r in runs]))} for key in runs[0]}
             if not args.no_bic:

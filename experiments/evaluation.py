@@ -7,7 +7,7 @@ speeds, hand stiffness and tremor differ.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -15,10 +15,10 @@ import inference
 from phasemodels import InputDrivenARHMM
 from phasemodels.evaluation import evaluate_segmentation
 from phasemodels.selection import select_phases
-from robot.sim import simulate_demonstrations
+from robot.sim import simulate_demonstration_sets, simulate_demonstrations
 from robot.sim.scenes import make_scene
 
-__all__ = ["bic_choice", "evaluate_task", "task_phases"]
+__all__ = ["bic_choice", "evaluate_seeds", "task_phases"]
 
 
 def task_phases(task: str) -> int:
@@ -26,17 +26,22 @@ def task_phases(task: str) -> int:
     return make_scene(task).num_phases
 
 
-def evaluate_task(
-    task: str, seed: int, model_options: dict[str, Any], num_test: int = 4, restarts: int = 5
-) -> dict[str, float]:
-    """Fit on two demonstrations of ``task`` and score on ``num_test`` unseen ones.
+def evaluate_seeds(
+    task: str, seeds: Sequence[int], model_options: dict[str, Any], num_test: int = 4, restarts: int = 5
+) -> list[dict[str, float]]:
+    """For every seed, fit on two demonstrations of ``task`` and score on ``num_test`` unseen ones.
 
     Besides the scores of :func:`phasemodels.evaluation.evaluate_segmentation`, for the
     valley ``plates_one_phase`` is 1.0 when the samples on the left plate and on the
-    right plate get the same (majority) phase.
+    right plate get the same (majority) phase. The demonstrations of all seeds are
+    simulated in one batch (the same ones each seed alone would give).
     """
-    train = simulate_demonstrations(task, 2, seed)
-    test = simulate_demonstrations(task, num_test, seed + 1000)
+    requests = [request for seed in seeds for request in ((2, seed), (num_test, seed + 1000))]
+    demos = simulate_demonstration_sets(task, requests)
+    return [_scores(task, seed, model_options, demos[2 * i], demos[2 * i + 1], restarts) for i, seed in enumerate(seeds)]
+
+
+def _scores(task: str, seed: int, model_options: dict[str, Any], train, test, restarts: int) -> dict[str, float]:
     model = InputDrivenARHMM(task_phases(task), **model_options)
     inference.fit_em(model, train, restarts=restarts, seed=seed)
     scores = evaluate_segmentation(model, test)

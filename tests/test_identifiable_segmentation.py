@@ -17,7 +17,7 @@ every task, which guards the choice without the hour the full table takes.
 
 import pytest
 
-from experiments.evaluation import bic_choice, evaluate_task, task_phases
+from experiments.evaluation import bic_choice, evaluate_seeds, task_phases
 from robot.sim.model_options import task_options
 
 pytestmark = pytest.mark.slow
@@ -27,8 +27,7 @@ SEEDS = range(5)
 
 @pytest.mark.parametrize("task", ["valley", "corner", "hose"])
 def test_segmentation_of_unseen_demonstrations(task):
-    for seed in SEEDS:
-        scores = evaluate_task(task, seed, task_options(task))
+    for seed, scores in zip(SEEDS, evaluate_seeds(task, SEEDS, task_options(task))):
         assert scores["smoothed_accuracy"] >= 0.95, (seed, scores)
         assert scores["filtered_accuracy"] >= 0.90, (seed, scores)
         assert scores["median_delay"] <= 0.05, (seed, scores)

@@ -15,6 +15,7 @@ from robot.sim import (
     SensorModel,
     Valley,
     make_scene,
+    simulate_demonstration_sets,
     simulate_demonstrations,
     write_demonstrations,
 )
@@ -114,6 +115,15 @@ def test_a_demonstration_does_not_depend_on_its_batch():
     batched = simulate_demonstrations("corner", 2, 5, speed=2.0)[0]
     assert np.array_equal(alone.state, batched.state) and np.array_equal(alone.wrench, batched.wrench)
     assert np.array_equal(alone.phase, batched.phase)
+
+
+def test_demonstration_sets_are_the_separate_calls_bit_for_bit():
+    sets = simulate_demonstration_sets("hose", [(1, 5), (2, 6)], speed=2.0)
+    for together, (num_demos, seed) in zip(sets, [(1, 5), (2, 6)]):
+        for a, b in zip(together, simulate_demonstrations("hose", num_demos, seed, speed=2.0), strict=True):
+            assert a.name == b.name and np.array_equal(a.time, b.time) and np.array_equal(a.state, b.state)
+            assert np.array_equal(a.wrench, b.wrench) and np.array_equal(a.phase, b.phase)
+            assert np.array_equal(a.orientation_reference, b.orientation_reference)
 
 
 def test_bad_arguments_raise_value_errors():

@@ -12,7 +12,12 @@
 
 from robot.sim.backend import Corner, Hose, SimulatedBackend, Valley
 from robot.sim.batch import SimulatedBatch, run_batch
-from robot.sim.demonstrator import DemonstratorOptions, simulate_demonstrations, write_demonstrations
+from robot.sim.demonstrator import (
+    DemonstratorOptions,
+    simulate_demonstration_sets,
+    simulate_demonstrations,
+    write_demonstrations,
+)
 from robot.sim.physics import ContactParameters, Plate, PlateSet, RobotParameters, Simulator, ToolState
 from robot.sim.scenes import CornerScene, HoseScene, Scene, ValleyScene, make_scene
 from robot.sim.sensor import SensorModel
@@ -37,6 +42,7 @@ __all__ = [
     "ValleyScene",
     "make_scene",
     "run_batch",
+    "simulate_demonstration_sets",
     "simulate_demonstrations",
     "write_demonstrations",
 ]

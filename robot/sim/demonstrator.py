@@ -316,52 +316,66 @@ def simulate_demonstrations(
         state ``x, y, z, rx, ry, rz`` (rotation vector relative to the start
         orientation, ``orientation_reference``) and wrench ``fx .. tz``.
     """
+    return simulate_demonstration_sets(task, [(num_demos, seed)], sides=sides, **options)[0]
+
+
+def simulate_demonstration_sets(
+    task: str,
+    requests: Sequence[tuple[int, int]],
+    *,
+    sides: str | Sequence[str] | None = None,
+    **options,
+) -> list[list[Demonstration]]:
+    """``[simulate_demonstrations(task, num_demos, seed, ...) for num_demos, seed in requests]``, bit for bit,
+    in one simulator batch.
+
+    A step of the batched simulator costs about as much for thirty runs as for one, so
+    an evaluation over many seeds simulates them together (a run does not depend on its
+    batch: see :mod:`robot.sim.physics`).
+    """
     scene = make_scene(task)
-    if not isinstance(num_demos, (int, np.integer)) or num_demos < 1:
-        raise ValueError(f"num_demos must be a positive integer, got {num_demos!r}")
     config = _options(options)
-    side_list = _resolve_sides(scene, int(num_demos), sides)
-    plans = [
-        plan_demonstration(scene, side, np.random.default_rng([seed, index]), config)
-        for index, side in enumerate(side_list)
-    ]
-    recording = _simulate(scene, plans, config)
-    demos = []
-    for index, (side, plan) in enumerate(zip(side_list, plans)):
-        length = int(math.floor((plan.durations.sum() + plan.hold) / config.sample_period + 1e-9)) + 1
-        noise_rng = np.random.default_rng([seed, index, 1])
-        wrench = config.sensor.measure(recording["wrench"][:length, index], noise_rng)
-        position = config.sensor.measure_position(recording["position"][:length, index], noise_rng)
-        time = np.arange(length) * config.sample_period
-        label = f"{task}-seed{seed}-{index:03d}" + (f"-{side}" if len(scene.sides) > 1 else "")
-        if scene.rotational:
-            quaternions = recording["orientation"][:length, index]
-            chart = quaternions_to_chart(quaternions, quaternions[0])
-            demos.append(
-                Demonstration(
-                    time=time,
-                    state=np.concatenate((position, chart), axis=1),
-                    wrench=wrench,
-                    phase=recording["phase"][:length, index],
-                    name=label,
-                    state_names=POSITION_NAMES + ROTATION_NAMES,
-                    wrench_names=FORCE_NAMES + TORQUE_NAMES,
-                    orientation_reference=quaternions[0],
-                )
-            )
-        else:
-            demos.append(
-                Demonstration(
-                    time=time,
-                    state=position,
-                    wrench=wrench[:, :3],
-                    phase=recording["phase"][:length, index],
-                    name=label,
-                    state_names=POSITION_NAMES,
-                    wrench_names=FORCE_NAMES,
-                )
-            )
-    return demos
+    jobs = []  # (request, index, seed, side, plan) per demonstration
+    for request, (num_demos, seed) in enumerate(requests):
+        if not isinstance(num_demos, (int, np.integer)) or num_demos < 1:
+            raise ValueError(f"num_demos must be a positive integer, got {num_demos!r}")
+        for index, side in enumerate(_resolve_sides(scene, int(num_demos), sides)):
+            plan = plan_demonstration(scene, side, np.random.default_rng([seed, index]), config)
+            jobs.append((request, index, seed, side, plan))
+    recording = _simulate(scene, [plan for *_, plan in jobs], config)
+    sets: list[list[Demonstration]] = [[] for _ in requests]
+    for column, (request, index, seed, side, plan) in enumerate(jobs):
+        sets[request].append(_demonstration(task, scene, config, recording, column, index, seed, side, plan))
+    return sets
+
+
+def _demonstration(
+    task: str, scene: Scene, config: DemonstratorOptions, recording: dict[str, np.ndarray],
+    column: int, index: int, seed: int, side: str, plan: Plan,
+) -> Demonstration:
+    """Demonstration ``index`` of ``seed``, read by its sensor from run ``column`` of the batch's recording."""
+    length = int(math.floor((plan.durations.sum() + plan.hold) / config.sample_period + 1e-9)) + 1
+    noise_rng = np.random.default_rng([seed, index, 1])
+    wrench = config.sensor.measure(recording["wrench"][:length, column], noise_rng)
+    position = config.sensor.measure_position(recording["position"][:length, column], noise_rng)
+    time = np.arange(length) * config.sample_period
+    label = f"{task}-seed{seed}-{index:03d}" + (f"-{side}" if len(scene.sides) > 1 else "")
+    phase = recording["phase"][:length, column]
+    if not scene.rotational:
+        return Demonstration(time=time, state=position, wrench=wrench[:, :3], phase=phase, name=label,
+                             state_names=POSITION_NAMES, wrench_names=FORCE_NAMES)
+    quaternions = recording["orientation"][:length, column]
+    chart = quaternions_to_chart(quaternions, quaternions[0])
+    return Demonstration(
+        time=time,
+        state=np.concatenate((position, chart), axis=1),
+        wrench=wrench,
+        phase=phase,
+        name=label,
+        state_names=POSITION_NAMES + ROTATION_NAMES,
+        wrench_names=FORCE_NAMES + TORQUE_NAMES,
+        orientation_reference=quaternions[0],
+    )
 
 
 def _simulate(scene: Scene, plans: Sequence[Plan], options: DemonstratorOptions) -> dict[str, np.ndarray]:
