@@ -12,7 +12,6 @@ import argparse
 import os
 import re
 import sys
-import time
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -101,22 +100,27 @@ def _sample_period(args: argparse.Namespace) -> float | None:
 
 
 def _load_demos(
-    paths: Sequence[str], args: argparse.Namespace, model=None, sample_period: float | None = None
+    paths: Sequence[str], args: argparse.Namespace, model_header: dict | None = None, sample_period: float | None = None
 ) -> tuple[list, list]:
     """Demonstrations as the model sees them, and the :class:`~phasemodels.resampling.Resampling` of each
     resampled one.
 
     Read from CSV/Parquet files, or from ROS bags when topics are given, in the conventions of
     ``--quaternion``, ``--wrench-sign`` and ``--columns``; with one rotation chart, relative to
-    ``model``'s orientation reference, else to the first file's first orientation; checked
-    against ``model``'s columns (``args.model`` its file); then put onto one regular
+    the orientation reference of the model whose header (:func:`phasemodels.modelheader.read_header`)
+    is ``model_header``, else to the first file's first orientation; checked against that model's
+    columns (``args.model`` its file); then put onto one regular
     ``sample_period`` (by default the first file's average step), each file resampled onto it a note on stderr.
     """
     from phasemodels.io import DemonstrationFileError, conform_wrench, load_demonstrations
     from phasemodels.resampling import recorded_period, regularise
 
     conventions = _file_conventions(args)
-    reference = None if model is None else model.orientation_reference
+    reference = None
+    if model_header is not None and model_header["orientation_reference"] is not None:
+        import numpy as np
+
+        reference = np.asarray(model_header["orientation_reference"], dtype=np.float64)
     if args.pose_topic or args.wrench_topic:
         if not (args.pose_topic and args.wrench_topic):
             raise UsageError("ROS bags need both --pose-topic and --wrench-topic")
@@ -134,8 +138,8 @@ def _load_demos(
             if Path(path).suffix.lower() in BAG_SUFFIXES or Path(path).is_dir():
                 raise DemonstrationFileError(path, "looks like a ROS bag; give --pose-topic and --wrench-topic")
         demos = load_demonstrations(list(paths), reference, conventions=conventions)
-    if model is not None:  # before any note, so that a file the model cannot read is one line
-        _check_model_columns(model, args.model, demos)
+    if model_header is not None:  # before any note, so that a file the model cannot read is one line
+        _check_model_columns(model_header, args.model, demos)
     resampled = []
 
     def note(resampling) -> None:
@@ -145,11 +149,11 @@ def _load_demos(
     return regularise(demos, sample_period or recorded_period(demos[0].time), note), resampled
 
 
-def _check_model_columns(model, model_path: str, demos: Sequence) -> None:
-    """Refuse a demonstration whose state and wrench columns are not those ``model`` was fitted on."""
+def _check_model_columns(model_header: dict, model_path: str, demos: Sequence) -> None:
+    """Refuse a demonstration whose state and wrench columns are not those the model was fitted on."""
     from phasemodels.io import DemonstrationFileError
 
-    expected = (*model.state_names, *model.wrench_names)
+    expected = (*model_header["state_names"], *model_header["wrench_names"])
     for demo in demos:
         found = (*demo.state_names, *demo.wrench_names)
         if found != expected:
@@ -574,7 +578,7 @@ def _segment_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_segment(args: argparse.Namespace) -> int:
     """Write the phase posteriors, Viterbi path and online phase of one demonstration (and plot them)."""
-    from phasemodels.modelfile import load_model
+    from phasemodels.modelheader import read_header
 
     inputs = [args.model, args.demo]
     out = check_output(args.out, args.force, inputs) if args.out else None
@@ -583,9 +587,14 @@ def run_segment(args: argparse.Namespace) -> int:
         _check_figure_format(plot)
         if out is not None and plot.resolve() == out.resolve():
             raise UsageError(f"--plot {plot}: is also --out; give the figure another name")
-    model, header = load_model(args.model)
-    # Measured as the fit measured its files: the model's orientation chart, at the model's rate.
-    (demo,), resampled = _load_demos([args.demo], args, model, header.sample_period)
+    # The model file's header and the recording first, both without torch: either one refused is one
+    # line within a second. Measured as the fit measured its files: the model's orientation chart,
+    # at the model's rate.
+    model_header = read_header(args.model)
+    (demo,), resampled = _load_demos([args.demo], args, model_header, model_header["sample_period"])
+    from phasemodels.modelfile import load_model
+
+    model, _ = load_model(args.model)
     table = segmentation_table(model, demo)
     figure = None
     if plot is not None:

@@ -34,10 +34,10 @@ entry or tensor) unless it describes a model, checked in this order and before
 anything the header describes is allocated:
 
 - its size: the safetensors header's length (the file's first 8 bytes) is at
-  most :data:`MAX_HEADER_BYTES` and within the file, and the JSON header is
-  nested at most :data:`MAX_JSON_DEPTH` deep;
+  most :data:`~phasemodels.modelheader.MAX_HEADER_BYTES` and within the file, and the JSON header is
+  nested at most :data:`~phasemodels.modelheader.MAX_JSON_DEPTH` deep;
 - its header: every entry of the right type, every hyperparameter and option in
-  its range (``n_phases`` within :data:`MAX_PHASES`, every option and hyperparameter
+  its range (``n_phases`` within :data:`~phasemodels.modelheader.MAX_PHASES`, every option and hyperparameter
   as :data:`phasemodels.config.OPTIONS` declares it: ``l2 >= 0``, ``ridge > 0``,
   ``wrench_dof > 0``, ``min_duration`` and ``dynamics_order`` bounded, ...);
 - the size of the model the header describes against the file's tensors, before
@@ -76,35 +76,26 @@ from safetensors.torch import save_file
 
 from inference import EMResult
 
-from .config import OPTIONS, ModelConfig, from_header
+from .config import ModelConfig, from_header
 from .exceptions import ModelFileError
 from .features import BUILTIN, FeatureFunction, resolve_features
 from .files import write_atomically
 from .model import InputDrivenARHMM
+from .modelheader import (
+    FORMAT,
+    FORMAT_VERSION,
+    HYPERPARAMETERS,
+    MAX_SAMPLE_PERIOD,
+    STRUCTURE_OPTIONS,
+    check_readable,
+    short,
+    validated_header,
+)
 
-FORMAT = "phasemodels-model"
-FORMAT_VERSION = 1
 EXTRAS_PREFIX = "extras."
 CHECKSUM_PREFIX = "sha256:"
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 SAFETENSORS_DTYPES = {torch.float64: "F64", torch.float32: "F32", torch.bool: "BOOL", torch.int64: "I64", torch.int32: "I32"}
-# The header's entries of the configuration (phasemodels.config): the options that shape the
-# model and the hyperparameters of its priors. Every field is stored; a file written before
-# the configuration existed lacks those that were at the paper's values, which loading takes.
-HYPERPARAMETERS = tuple(name for name, option in OPTIONS.items() if option.stored == "hyperparameters")
-STRUCTURE_OPTIONS = tuple(name for name, option in OPTIONS.items() if option.stored == "options")
-# Sizes a model file may describe. The safetensors header of a model is a few kilobytes (its
-# JSON extras, the impedance primitives, a few more); 16 MiB bounds what is read before the
-# file's own tensors are checked, and a header nests a few levels. The phases and coordinates
-# are bounded by the file's tensors, whose shapes must be the model's: these bounds are for
-# sanity (contact tasks have a handful of phases, a pose and a wrench 6 or 7 coordinates
-# each); the configuration bounds the dynamics order and the minimum duration.
-MAX_HEADER_BYTES = 16 * 2**20
-MAX_JSON_DEPTH = 32
-MAX_PHASES = 1000
-# A recording samples at least once an hour (this also bounds an integer that float() could not hold).
-MAX_SAMPLE_PERIOD = 3600.0
-MAX_COORDINATES = 256
 # The smallest variance of a fitted covariance, relative to its covariance floor Psi (the
 # component's ``prior_scale``, ``covariance_floor`` times the data's variance): every M-step
 # gives (scatter + Psi) / W >= Psi / W (:mod:`inference.regression`; the Student t's and the
@@ -313,13 +304,11 @@ def load_model(
             entry or tensor.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(path, "model file does not exist" if not path.exists() else "is not a file")
-    _check_header_length(path)
+    check_readable(path)
     try:
         with safe_open(str(path), framework="pt") as handle:
             metadata = handle.metadata() or {}
-            header = _read_header(path, metadata)
+            header = validated_header(path, metadata)
             slices = {name: handle.get_slice(name) for name in handle.keys()}
             found = {name: (tuple(piece.get_shape()), piece.get_dtype()) for name, piece in slices.items()}
             _check_model_size(path, header, found)
@@ -361,161 +350,6 @@ def load_model(
     )
 
 
-def _check_header_length(path: Path) -> None:
-    """Refuse a file whose safetensors header (its length in the first 8 bytes, little endian)
-    is longer than :data:`MAX_HEADER_BYTES` or than the file, before anything reads it."""
-    unreadable = "is not a readable safetensors model file"
-    try:
-        size = path.stat().st_size
-        with open(path, "rb") as file:
-            prefix = file.read(8)
-    except OSError as error:
-        raise ModelFileError(path, f"cannot be read ({error.strerror or error})") from None
-    if len(prefix) < 8:
-        raise ModelFileError(path, f"{unreadable} ({size} bytes, shorter than the 8-byte length of a safetensors header)")
-    length = int.from_bytes(prefix, "little")
-    if length > MAX_HEADER_BYTES:
-        raise ModelFileError(
-            path, f"{unreadable} (its header would be {length} bytes, more than the {MAX_HEADER_BYTES} a model file's may have)"
-        )
-    if 8 + length > size:
-        raise ModelFileError(
-            path, f"{unreadable} (its header would be {length} bytes, but the file has {size - 8} after its length)"
-        )
-
-
-def _parse_json(path: Path, text: str) -> Any:
-    """The JSON header ``text``, nested at most :data:`MAX_JSON_DEPTH` deep."""
-    problem = f"the header is nested deeper than the {MAX_JSON_DEPTH} levels a model header may have"
-    try:
-        value = json.loads(text)
-    except RecursionError:
-        raise ModelFileError(path, problem) from None
-    except ValueError as error:  # JSONDecodeError, and integers of more digits than Python converts
-        raise ModelFileError(path, f"the header is not valid JSON ({error})") from None
-    level = [value]  # breadth first: the values nested as deep as the loop has gone
-    for _ in range(MAX_JSON_DEPTH):
-        level = [item for node in level if isinstance(node, (dict, list)) for item in _children(node)]
-    if any(isinstance(node, (dict, list)) for node in level):
-        raise ModelFileError(path, problem)
-    return value
-
-
-def _children(node: dict | list) -> Any:
-    """The values in a JSON object or array."""
-    return node.values() if isinstance(node, dict) else node
-
-
-def _read_header(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
-    """The validated JSON header of a file's safetensors metadata: types and ranges of every entry."""
-    if metadata.get("format") != FORMAT:
-        found = f"format {metadata['format']!r}" if "format" in metadata else "no format entry"
-        raise ModelFileError(path, f"is not a phasemodels model file ({found} in its metadata; expected {FORMAT!r})")
-    version = metadata.get("format_version")
-    if version != str(FORMAT_VERSION):
-        raise ModelFileError(
-            path,
-            f"has model format version {version!r}, which this phasemodels cannot read "
-            f"(it reads version {FORMAT_VERSION}); upgrade phasemodels or re-save the model",
-        )
-    header = _parse_json(path, metadata.get("header", ""))
-    if not isinstance(header, dict):
-        raise ModelFileError(path, "the header is not a JSON object")
-    expected_types = {
-        "format_version": int,
-        "n_phases": int,
-        "transition_features": str,
-        "custom_features": bool,
-        "state_names": list,
-        "wrench_names": list,
-        "feature_names": list,
-        "hyperparameters": dict,
-        "options": dict,
-        "dtype": str,
-        "fit": dict,
-        "extras": dict,
-        "extra_tensors": list,
-    }
-    for name, kind in expected_types.items():
-        if name not in header:
-            raise ModelFileError(path, f"the header has no {name!r} entry")
-        value = header[name]
-        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise ModelFileError(path, f"the header's {name!r} is {_short(value)}, expected a {kind.__name__}")
-    if header["format_version"] != FORMAT_VERSION:
-        raise ModelFileError(path, f"the header's format_version {header['format_version']} contradicts the metadata's")
-    if not 1 <= header["n_phases"] <= MAX_PHASES:
-        raise ModelFileError(
-            path, f"the header's n_phases is {_short(header['n_phases'])}; it must be from 1 to {MAX_PHASES}"
-        )
-    for name in ("state_names", "wrench_names", "feature_names", "extra_tensors"):
-        if not all(isinstance(item, str) for item in header[name]):
-            raise ModelFileError(path, f"the header's {name!r} must be a list of strings")
-    for name in ("state_names", "wrench_names"):
-        names = header[name]
-        if not 1 <= len(names) <= MAX_COORDINATES or len(set(names)) != len(names) or not all(names):
-            raise ModelFileError(
-                path, f"the header's {name!r} is {_short(names)}; it must be 1 to {MAX_COORDINATES} distinct non-empty names"
-            )
-    if header["dtype"] not in DTYPES:
-        raise ModelFileError(path, f"the header's dtype {_short(header['dtype'])} is not one of {sorted(DTYPES)}")
-    _check_hyperparameters(path, header["hyperparameters"])
-    _check_options(path, header["options"])
-    _check_orientation_reference(path, header)
-    _check_sample_period(path, header)
-    return header
-
-
-def _check_orientation_reference(path: Path, header: dict[str, Any]) -> None:
-    """The optional ``orientation_reference``: null, or a unit quaternion (files before it have none)."""
-    reference = header.setdefault("orientation_reference", None)
-    if reference is None:
-        return
-    if not (isinstance(reference, list) and len(reference) == 4 and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in reference
-    )) or abs(math.sqrt(sum(v * v for v in reference)) - 1.0) > 1e-6:
-        raise ModelFileError(
-            path, f"the header's orientation_reference is {_short(reference)}; it must be null or a unit quaternion [qx, qy, qz, qw]"
-        )
-
-
-def _check_sample_period(path: Path, header: dict[str, Any]) -> None:
-    """The optional ``sample_period``: null, or a positive finite number of seconds (files before it have none)."""
-    period = header.setdefault("sample_period", None)
-    if period is None:
-        return
-    number = isinstance(period, (int, float)) and not isinstance(period, bool)
-    if not (number and 0.0 < period <= MAX_SAMPLE_PERIOD):
-        raise ModelFileError(
-            path, f"the header's sample_period is {_short(period)}; it must be null or a number of seconds "
-                  f"above 0 and at most {MAX_SAMPLE_PERIOD:g}"
-        )
-    header["sample_period"] = float(period)
-
-
-def _check_hyperparameters(path: Path, hyperparameters: Mapping[str, Any]) -> None:
-    """Every hyperparameter known and in its range (:data:`phasemodels.config.OPTIONS`)."""
-    unknown = sorted(set(hyperparameters) - set(HYPERPARAMETERS))
-    if unknown:
-        raise ModelFileError(path, f"the header's hyperparameters {_short(unknown)} are not known hyperparameters")
-    for name, value in hyperparameters.items():
-        if not OPTIONS[name].accepts(value):
-            raise ModelFileError(
-                path, f"the header's hyperparameter {name!r} is {_short(value)}; it must be {OPTIONS[name].expected()}"
-            )
-
-
-def _check_options(path: Path, options: Mapping[str, Any]) -> None:
-    """Every option known and in its range (:data:`phasemodels.config.OPTIONS`; combinations are the
-    configuration's to refuse)."""
-    for name, value in options.items():
-        if name not in STRUCTURE_OPTIONS:
-            raise ModelFileError(path, f"the header's option {_short(name)} = {_short(value)} is not a known model option")
-        if not OPTIONS[name].accepts(value):
-            expected = OPTIONS[name].expected().replace(" or None", " or null")
-            raise ModelFileError(path, f"the header's option {name!r} is {_short(value)}; it must be {expected}")
-
-
 def _check_model_size(path: Path, header: dict[str, Any], found: Mapping[str, tuple]) -> None:
     """Refuse a header whose model would hold more values than the file's tensors.
 
@@ -550,7 +384,7 @@ def _empty_model(path: Path, header: dict[str, Any], transition_features: Featur
             raise ModelFileError(path, f"was fitted with transition features {name!r}, not {features.name!r}")
     else:
         if name not in BUILTIN:
-            raise ModelFileError(path, f"unknown transition features {_short(name)}; choose one of {sorted(BUILTIN)}")
+            raise ModelFileError(path, f"unknown transition features {short(name)}; choose one of {sorted(BUILTIN)}")
         if transition_features is not None:
             raise ModelFileError(path, f"uses the built-in transition features {name!r}; do not pass transition_features=")
         features = BUILTIN[name]
@@ -563,7 +397,7 @@ def _empty_model(path: Path, header: dict[str, Any], transition_features: Featur
         raise ModelFileError(path, f"the header does not describe a valid model ({error})") from None
     if list(names) != header["feature_names"]:
         raise ModelFileError(
-            path, f"the header's feature_names {_short(header['feature_names'])} do not match the features' {_short(names)}"
+            path, f"the header's feature_names {short(header['feature_names'])} do not match the features' {short(names)}"
         )
     return model
 
@@ -582,11 +416,11 @@ def _check_tensors(path: Path, model: InputDrivenARHMM, header: dict[str, Any], 
     unexpected = sorted(name for name in found if name not in expected and not name.startswith(EXTRAS_PREFIX))
     if unexpected:
         raise ModelFileError(
-            path, f"unexpected tensors {_short(unexpected)} (not part of a {header['n_phases']}-phase model)"
+            path, f"unexpected tensors {short(unexpected)} (not part of a {header['n_phases']}-phase model)"
         )
     if extras != sorted(header["extra_tensors"]):
         raise ModelFileError(
-            path, f"extra tensors {_short(extras)} do not match the header's list {_short(sorted(header['extra_tensors']))}"
+            path, f"extra tensors {short(extras)} do not match the header's list {short(sorted(header['extra_tensors']))}"
         )
 
 
@@ -597,7 +431,7 @@ def _check_checksum(path: Path, metadata: Mapping[str, str], tensors: Mapping[st
         return
     if not (stored.startswith(CHECKSUM_PREFIX) and len(stored) == len(CHECKSUM_PREFIX) + 64):
         raise ModelFileError(
-            path, f"the metadata's checksum {_short(stored)} is not a {CHECKSUM_PREFIX}<64 hex digits> checksum"
+            path, f"the metadata's checksum {short(stored)} is not a {CHECKSUM_PREFIX}<64 hex digits> checksum"
         )
     if tensor_checksum(tensors) != stored:
         raise ModelFileError(path, "tensor data do not match the file's checksum (the file is damaged)")
@@ -690,9 +524,3 @@ def _entry(value: torch.Tensor, index: tuple[int, ...]) -> str:
 def _options_text(header: Mapping[str, Any]) -> str:
     """The header's options as ``name=value`` for messages."""
     return ", ".join(f"{key}={value!r}" for key, value in sorted(header["options"].items())) or "no options"
-
-
-def _short(value: Any, limit: int = 80) -> str:
-    """``repr(value)`` cut to ``limit`` characters, so a hostile header cannot fill a message."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -27,7 +27,8 @@ from helpers.processes import run_cli
 from phasemodels import cli
 from phasemodels.io import save_demonstrations
 from phasemodels.model import InputDrivenARHMM
-from phasemodels.modelfile import HYPERPARAMETERS, STRUCTURE_OPTIONS, ModelFileError, load_model, save_model
+from phasemodels.modelfile import ModelFileError, load_model, save_model
+from phasemodels.modelheader import HYPERPARAMETERS, STRUCTURE_OPTIONS
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
 # Bounded runs: no example database in the checkout, and a deadline far above an example's

@@ -25,13 +25,13 @@ from phasemodels import cli
 from phasemodels.io import save_demonstrations
 from phasemodels.model import InputDrivenARHMM
 from phasemodels.modelfile import (
-    MAX_HEADER_BYTES,
     RELATIVE_VARIANCE_FLOOR,
     covariance_factor_floor,
     load_model,
     save_model,
     tensor_checksum,
 )
+from phasemodels.modelheader import MAX_HEADER_BYTES
 from phasemodels.synthetic import reference_model, sample_demonstrations
 
 # Every kind of tensor a model has: dynamics of order 2 (lags, prior precision and scale), a
