@@ -128,6 +128,7 @@ class SimulatedBackend:
         """The underlying one-run :class:`Simulator` (state, contact)."""
         return self._sim
 
+    @torch.inference_mode()  # a plant is not differentiated: no autograd bookkeeping of its operations
     def tick(self) -> bool:
         """Simulate one control period under the last command; ``False`` once closed or past the time limit."""
         if self._closed or self.time >= self.time_limit - 1e-9:

@@ -378,6 +378,7 @@ def _demonstration(
     )
 
 
+@torch.inference_mode()  # nothing here is differentiated: no autograd bookkeeping of every operation
 def _simulate(scene: Scene, plans: Sequence[Plan], options: DemonstratorOptions) -> dict[str, np.ndarray]:
     """Run all plans as one batch; arrays ``(samples, B, ...)`` of exact readings."""
     dtype = torch.float64
