@@ -306,7 +306,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     from robot.report import force_figure, path_figure, phase_figure, write_summary
     from robot.sequencer import Sequencer
-    from robot.sim import ValleyScene, simulate_demonstrations
+    from robot.sim import ValleyScene, simulate_demonstration_sets
     from robot.sim.batch import SimulatedBatch, run_batch
 
     out = check_output_directory(args.out)
@@ -316,8 +316,9 @@ def run_demo(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     clock = time.perf_counter()
     torch.set_num_threads(1)  # tiny tensors: a second OpenMP thread costs more than it gives
-    demos = simulate_demonstrations("valley", DEMO_LEARNING_DEMOS, args.seed, sides=["left", "right"])
-    evaluation = simulate_demonstrations("valley", DEMO_EVALUATION_DEMOS, args.seed + 1)
+    # One simulator batch for both sets; the sides alternate from the left (learning: left, right).
+    requests = [(DEMO_LEARNING_DEMOS, args.seed), (DEMO_EVALUATION_DEMOS, args.seed + 1)]
+    demos, evaluation = simulate_demonstration_sets("valley", requests)
     print(f"simulated {len(demos)} valley demonstrations for learning, {len(evaluation)} for evaluation")
     model, result, table, figure = _choose_and_fit(demos, args.seed)
     if figure is not None:
@@ -331,7 +332,8 @@ def run_demo(args: argparse.Namespace) -> int:
         accuracies[label] = float(best_permutation_accuracy(truth, predicted, max(k, 3)))
     print(f"K = {k}; segmentation accuracy (best label permutation): " + ", ".join(f"{a} {v:.3f}" for a, v in accuracies.items()))
     extras = attach_primitives(model, demos)
-    save_model(model, out / "model.safetensors", fit_summary(result, DEMO_RESTARTS), extras=extras, overwrite=args.force)
+    save_model(model, out / "model.safetensors", fit_summary(result, DEMO_RESTARTS), extras=extras, overwrite=args.force,
+               sample_period=demos[0].sample_period)
     from robot.primitives import primitives_from_dict
 
     primitives = primitives_from_dict(extras["primitives"])
