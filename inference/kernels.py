@@ -7,7 +7,9 @@ samples on as many threads as torch uses (:func:`use_torch_threads`), so a
 process-pool worker limited to one torch thread stays on one core. Scalar
 ``math.exp`` and ``math.log`` calls keep a loop scalar: the kernels take
 :func:`exp_nonpositive` and :func:`log_positive`, which vectorise (with numpy's
-error model, so that a division carries no zero check either).
+error model, so that a division carries no zero check either). Loops that must
+vectorise index unsigned (:func:`_at`): numba's wraparound of negative signed
+indices is a select per access that keeps them scalar.
 
 The forward-backward kernel runs in probability space with per-step
 normalisation. It shifts each step's log transitions and log likelihoods by their
@@ -16,6 +18,8 @@ underflows (every path less likely than 1e-308 relative to the step's best
 entries), or whose transitions hold entries below e^-700 relative to the step's
 largest (structural zeros among them), is marked, and the caller recomputes it in
 log space with :func:`log_forward_backward` (see ``inference.messages._kernel_forward_backward``).
+At 10^6 steps it is bound by memory: K = 10's transitions and xi are 800 MB each,
+which it reads and writes about twice (``benchmarks/forward_backward.py``).
 """
 
 from __future__ import annotations
@@ -29,6 +33,9 @@ from pathlib import Path
 import numba
 import numpy as np
 import torch
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 # The workqueue layer starts plain threads: it neither competes with torch's OpenMP
 # pool nor needs TBB. An explicit NUMBA_THREADING_LAYER wins.
@@ -92,125 +99,193 @@ def use_torch_threads() -> None:
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
 
 
-@numba.njit(parallel=True, cache=_CACHE, error_model="numpy")
-def scaled_forward_backward(log_initial, log_transition, log_likelihood, lengths, gamma, xi, log_norm):
-    """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding) and ``log_norm (N,)``.
+@intrinsic
+def _prefetch(typingctx, array, index):
+    """Ask the CPU to bring the cache line of ``array.flat[index]`` towards its caches (to L2),
+    for reading; a hint, which never faults, so ``index`` may lie outside the array."""
+    if not isinstance(array, types.Array) or not isinstance(index, types.Integer):
+        return None
 
-    Every potential comes in log space. Each step's transition and likelihood terms
-    are shifted by their maxima and exponentiated ``_BLOCK`` steps at a time (the
-    exponentials vectorise), so nothing overflows, whether or not the transitions are
-    normalised. ``log_norm[n]`` receives chain n's log marginal likelihood, or NaN
-    when the chain must be recomputed in log space. During the forward pass ``gamma``
-    holds the scaled likelihoods and ``xi`` the scaled transition probabilities,
-    which the backward pass reads before overwriting them.
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        address = builder.bitcast(builder.gep(data, [args[1]]), ir.IntType(8).as_pointer())
+        i32 = ir.IntType(32)
+        function = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [address.type, i32, i32, i32]), "llvm.prefetch.p0i8"
+        )
+        # read (0), moderate temporal locality (2: L2 and below), data cache (1)
+        builder.call(function, [address, ir.Constant(i32, 0), ir.Constant(i32, 2), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return types.void(array, index), codegen
+
+
+_ORDER_MASK = np.int64(0x7FFFFFFFFFFFFFFF)
+
+
+@numba.njit(inline="always")
+def _ordered_bits(bits):
+    """The bits of a float64 (as int64) mapped so that integer order is the floats' order (-0 < +0,
+    NaN beyond infinity); the map is its own inverse. Integer minima and maxima vectorise where
+    float ones do not (without fastmath), and they give NaN, not drop it, where NaN is the largest."""
+    return bits ^ ((bits >> 63) & _ORDER_MASK)
+
+
+@numba.njit(inline="always")
+def _at(index):
+    """An index known to be non-negative, as unsigned: signed indices carry numba's wraparound for
+    negative ones, a select per access that keeps the loops over them from vectorising."""
+    return np.uint64(index)
+
+
+# The backward pass reads xi and the forward probabilities in descending order of steps, which the
+# hardware prefetchers follow poorly: it asks for the data this many entries of xi ahead.
+_PREFETCH_AHEAD = 2048
+
+
+@numba.njit(parallel=True, cache=_CACHE, error_model="numpy")
+def scaled_forward_backward(log_initial, log_transition, log_likelihood, lengths, gamma, xi, log_norm, norms):
+    """Fill ``gamma (N,T,K)``, ``xi (N,T-1,K,K)`` (zero on padding) and ``log_norm (N,)``; ``norms (N,T)`` is scratch.
+
+    Every potential comes in log space. Step t's terms ``log_transition[t-1, i, j] +
+    log_likelihood[t, j]`` are shifted by the sum of the two maxima and exponentiated
+    ``_BLOCK`` steps at a time into xi itself (the exponentials vectorise), so nothing
+    overflows, whether or not the transitions are normalised. ``log_norm[n]`` receives
+    chain n's log marginal likelihood, or NaN when the chain must be recomputed in
+    log space. During the forward pass ``gamma`` holds the normalised forward
+    probabilities and ``xi`` the scaled products of transition and likelihood, which
+    the backward pass reads before overwriting both in place: each entry of xi costs
+    one exponential, and xi is written once and then read and written once more
+    (besides the outputs, only the normalisers ``norms`` have an entry per step). Every
+    loop over entries indexes them unsigned, in flat views of the (C-contiguous)
+    arrays, so that it vectorises.
     """
-    num_chains, _, num_states = log_likelihood.shape
+    num_chains, num_steps, num_states = log_likelihood.shape
     width = num_states * num_states
+    flat_xi = xi.reshape(num_chains, xi.shape[1] * width)
+    flat_transition = log_transition.reshape(num_chains, log_transition.shape[1] * width)
+    flat_likelihood = log_likelihood.reshape(num_chains, num_steps * num_states)
+    flat_gamma = gamma.reshape(num_chains, num_steps * num_states)
+    ahead_steps = max(1, _PREFETCH_AHEAD // width)
     for n in numba.prange(num_chains):
         length = lengths[n]
         gamma[n, length:] = 0.0  # padding; the caller need not clear the outputs
         xi[n, max(length - 1, 0):] = 0.0
-        alpha = np.empty((length, num_states))
-        norms = np.empty(length)
-        transition = np.empty(_BLOCK * width)
-        likelihood = np.empty(_BLOCK * num_states)
+        pair = flat_xi[n]  # step t's entries start at (t - 1) * width
+        transition = flat_transition[n]
+        transition_bits = transition.view(np.int64)
+        likelihood = flat_likelihood[n]
+        alpha = flat_gamma[n]  # the forward probabilities, then gamma
+        norm = norms[n]
         shifts = np.empty(_BLOCK)
+        column = np.empty(num_states)
+        accumulated = np.empty(num_states)
         failed = False
         log_total = 0.0
         shift = -np.inf
         for j in range(num_states):
-            shift = max(shift, log_initial[n, j] + log_likelihood[n, 0, j])
+            shift = max(shift, log_initial[n, j] + likelihood[j])
         if not np.isfinite(shift):
             failed = True
         else:
             log_total += shift
             total = 0.0
             for j in range(num_states):
-                value = math.exp(log_initial[n, j] + log_likelihood[n, 0, j] - shift)
-                alpha[0, j] = value
+                value = math.exp(log_initial[n, j] + likelihood[j] - shift)
+                alpha[j] = value
                 total += value
-            norms[0] = total
+            norm[0] = total
             for j in range(num_states):
-                alpha[0, j] /= total
+                alpha[j] /= total
         for start in range(1, length, _BLOCK):
             if failed:
                 break
             count = min(_BLOCK, length - start)
-            # The block's log potentials less their step's maxima, then their exponentials in flat loops.
+            block = (start - 1) * width
+            # The block's log terms less their step's maxima, written where their exponentials go.
             for b in range(count):
                 t = start + b
-                largest = -np.inf
-                smallest = np.inf
-                for i in range(num_states):
-                    for j in range(num_states):
-                        value = log_transition[n, t - 1, i, j]
-                        largest = value if value > largest else largest
-                        smallest = value if value < smallest else smallest
+                entries = (t - 1) * width
+                largest = np.int64(-0x7FFFFFFFFFFFFFFF)
+                smallest = np.int64(0x7FFFFFFFFFFFFFFF)
+                for e in range(width):
+                    key = _ordered_bits(transition_bits[_at(entries + e)])
+                    largest = key if key > largest else largest
+                    smallest = key if key < smallest else smallest
+                largest_value = np.int64(_ordered_bits(largest)).view(np.float64)
+                smallest_value = np.int64(_ordered_bits(smallest)).view(np.float64)
                 l_shift = -np.inf
                 for j in range(num_states):
-                    value = log_likelihood[n, t, j]
+                    value = likelihood[_at(t * num_states + j)]
                     l_shift = value if value > l_shift else l_shift
                 # An entry below e^-700 of its step's largest (a structural zero among them),
-                # or a non-finite maximum, sends the chain to log space.
-                if not (smallest - largest >= _SPARSE_LOG_RATIO and l_shift - l_shift == 0.0):
+                # or a non-finite maximum (NaN included), sends the chain to log space.
+                if not (smallest_value - largest_value >= _SPARSE_LOG_RATIO and l_shift - l_shift == 0.0):
                     failed = True
-                shifts[b] = largest + l_shift
-                for i in range(num_states):
-                    for j in range(num_states):
-                        transition[b * width + i * num_states + j] = log_transition[n, t - 1, i, j] - largest
+                shifts[b] = largest_value + l_shift
                 for j in range(num_states):
-                    likelihood[b * num_states + j] = log_likelihood[n, t, j] - l_shift
+                    column[j] = likelihood[_at(t * num_states + j)] - l_shift
+                for i in range(num_states):
+                    row = entries + i * num_states
+                    for j in range(num_states):
+                        pair[_at(row + j)] = (transition[_at(row + j)] - largest_value) + column[j]
             if failed:
                 break
             for e in range(count * width):
-                transition[e] = exp_nonpositive(transition[e])
-            for e in range(count * num_states):
-                likelihood[e] = exp_nonpositive(likelihood[e])
+                pair[_at(block + e)] = exp_nonpositive_fused(pair[_at(block + e)])
             for b in range(count):
                 t = start + b
+                entries = (t - 1) * width
+                for j in range(num_states):
+                    accumulated[j] = 0.0
+                for i in range(num_states):
+                    previous = alpha[_at((t - 1) * num_states + i)]
+                    row = entries + i * num_states
+                    for j in range(num_states):
+                        accumulated[j] += previous * pair[_at(row + j)]
                 total = 0.0
                 for j in range(num_states):
-                    lik = likelihood[b * num_states + j]
-                    gamma[n, t, j] = lik
-                    acc = 0.0
-                    for i in range(num_states):
-                        probability = transition[b * width + i * num_states + j]
-                        xi[n, t - 1, i, j] = probability
-                        acc += alpha[t - 1, i] * probability
-                    value = acc * lik
-                    alpha[t, j] = value
-                    total += value
+                    total += accumulated[j]
                 if not (total > 0.0 and total < np.inf):
                     failed = True
                     break
-                norms[t] = total
+                norm[t] = total
                 log_total += shifts[b]
                 inverse = 1.0 / total
                 for j in range(num_states):
-                    alpha[t, j] *= inverse
+                    alpha[_at(t * num_states + j)] = accumulated[j] * inverse
         if failed:
             log_norm[n] = np.nan
             continue
         beta = np.ones(num_states)
-        previous = np.empty(num_states)
+        weight = np.empty(num_states)
         for t in range(length - 1, 0, -1):
-            for i in range(num_states):
-                previous[i] = 0.0
-            inverse = 1.0 / norms[t]
+            entries = (t - 1) * width
+            if t > ahead_steps:
+                for e in range(0, width, 8):  # a cache line holds 8 entries
+                    _prefetch(pair, entries - ahead_steps * width + e)
+                _prefetch(alpha, (t - 1 - ahead_steps) * num_states)
+                _prefetch(norm, t - ahead_steps)
+            inverse = 1.0 / norm[t]
             for j in range(num_states):
-                gamma_weight = gamma[n, t, j] * beta[j] * inverse
-                for i in range(num_states):
-                    weight = xi[n, t - 1, i, j] * gamma_weight
-                    xi[n, t - 1, i, j] = alpha[t - 1, i] * weight
-                    previous[i] += weight
-            for j in range(num_states):
-                gamma[n, t, j] = alpha[t, j] * beta[j]
+                weight[j] = beta[j] * inverse
             for i in range(num_states):
-                beta[i] = previous[i]
+                previous = alpha[_at((t - 1) * num_states + i)]
+                row = entries + i * num_states
+                total = 0.0
+                for j in range(num_states):
+                    value = pair[_at(row + j)] * weight[j]
+                    pair[_at(row + j)] = previous * value
+                    total += value
+                accumulated[i] = total
+            for j in range(num_states):
+                alpha[_at(t * num_states + j)] *= beta[j]
+            for i in range(num_states):
+                beta[i] = accumulated[i]
         for j in range(num_states):
-            gamma[n, 0, j] = alpha[0, j] * beta[j]
+            alpha[j] *= beta[j]
         for t in range(length):
-            log_total += log_positive(norms[t])
+            log_total += log_positive(norm[t])
         log_norm[n] = log_total
 
 
@@ -327,15 +402,9 @@ _LN2_HIGH = 6.93147180369123816490e-01
 _LN2_LOW = 1.90821492927058770002e-10
 
 
-@numba.njit(cache=_CACHE)
-def exp_nonpositive(x):
-    """``exp(x)`` for ``x <= 0`` (-inf included) within one unit in the last place, in code that vectorises.
-
-    A call of ``math.exp`` per value keeps loops scalar; this range reduction, the
-    Taylor polynomial of exp(r) to degree 13 (truncation below 2e-16 relative) and
-    the power of two built from its bits (in two factors, so results reach the
-    smallest subnormal) compile to SIMD instructions inside a loop.
-    """
+@numba.njit(inline="always")
+def _exp_terms(x):
+    """The arithmetic of :func:`exp_nonpositive`, inlined into its callers (so it takes their fastmath flags)."""
     x = -746.0 if x < -746.0 else x  # exp(-746) rounds to 0; a select (NaN stays), where max() keeps loops scalar
     k = math.floor(x * _LOG2_E + 0.5)
     r = (x - k * _LN2_HIGH) - k * _LN2_LOW
@@ -358,6 +427,30 @@ def exp_nonpositive(x):
     first = np.int64((half + 1023) << 52).view(np.float64)
     second = np.int64((power - half + 1023) << 52).view(np.float64)
     return p * first * second
+
+
+@numba.njit(cache=_CACHE)
+def exp_nonpositive(x):
+    """``exp(x)`` for ``x <= 0`` (-inf included) within one unit in the last place, in code that vectorises.
+
+    A call of ``math.exp`` per value keeps loops scalar; this range reduction, the
+    Taylor polynomial of exp(r) to degree 13 (truncation below 2e-16 relative) and
+    the power of two built from its bits (in two factors, so results reach the
+    smallest subnormal) compile to SIMD instructions inside a loop.
+    """
+    return _exp_terms(x)
+
+
+@numba.njit(cache=_CACHE, fastmath={"contract"})
+def exp_nonpositive_fused(x):
+    """:func:`exp_nonpositive` with its multiply-adds fused (FMA): about half the instructions.
+
+    The same polynomial, evaluated with one rounding per Horner step instead of two,
+    so it is as accurate (within one unit in the last place); its results may differ
+    from :func:`exp_nonpositive`'s in the last bit. Only contraction is allowed: no
+    reassociation, and infinities and NaN keep their meaning.
+    """
+    return _exp_terms(x)
 
 
 # log(x) = k ln 2 + log(1 + f) with x = 2^k (1 + f), sqrt(1/2) <= 1 + f < sqrt(2).

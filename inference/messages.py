@@ -180,10 +180,11 @@ def _kernel_forward_backward(potentials: HMMPotentials) -> Posterior:
     gamma = torch.empty_like(log_likelihood)  # the kernels write every entry
     xi = torch.empty_like(log_transition)
     total = torch.empty_like(log_initial[:, 0])
+    norms = log_likelihood.new_empty(log_likelihood.shape[:2])  # scratch: each step's normaliser
     lengths = mask.sum(-1).numpy()
     arrays = (log_initial.numpy(), log_transition.numpy(), log_likelihood.numpy(), lengths)
     use_torch_threads()
-    scaled_forward_backward(*arrays, gamma.numpy(), xi.numpy(), total.numpy())
+    scaled_forward_backward(*arrays, gamma.numpy(), xi.numpy(), total.numpy(), norms.numpy())
     exact = torch.isnan(total)
     if exact.any():
         log_forward_backward(*arrays, exact.nonzero().squeeze(-1).numpy(), gamma.numpy(), xi.numpy(), total.numpy())

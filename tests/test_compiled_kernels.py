@@ -212,3 +212,105 @@ def test_filter_and_viterbi_kernels_match_torch(early, ordered):
     # Continuous random potentials have no ties, so the paths are exactly the same.
     assert torch.equal(compiled_paths, reference_paths)
     torch.testing.assert_close(compiled_joint, reference_joint, rtol=1e-14, atol=0)
+
+
+def test_fused_exponential_is_within_an_ulp_of_the_c_library():
+    import math
+
+    import numpy as np
+
+    from inference.kernels import exp_nonpositive, exp_nonpositive_fused
+
+    values = np.concatenate([-np.random.default_rng(8).uniform(0, 30, 2000), np.linspace(-746, 0, 2001)])
+    for x in values:
+        assert abs(exp_nonpositive_fused(x) - math.exp(x)) <= 2.3e-16 * math.exp(x) + 5e-324
+        assert abs(exp_nonpositive_fused(x) - exp_nonpositive(x)) <= 2.3e-16 * math.exp(x) + 5e-324
+    assert exp_nonpositive_fused(0.0) == 1.0
+    assert exp_nonpositive_fused(-np.inf) == 0.0 and exp_nonpositive_fused(-800.0) == 0.0
+    assert math.isnan(exp_nonpositive_fused(np.nan))
+
+
+def test_ordered_bits_give_the_float_order():
+    import numba
+    import numpy as np
+
+    from inference.kernels import _ordered_bits
+
+    @numba.njit
+    def extremes(values):
+        bits = values.view(np.int64)
+        largest, smallest = np.int64(-0x7FFFFFFFFFFFFFFF), np.int64(0x7FFFFFFFFFFFFFFF)
+        for e in range(bits.shape[0]):
+            key = _ordered_bits(bits[e])
+            largest = key if key > largest else largest
+            smallest = key if key < smallest else smallest
+        return np.int64(_ordered_bits(largest)).view(np.float64), np.int64(_ordered_bits(smallest)).view(np.float64)
+
+    rng = np.random.default_rng(9)
+    for values in (rng.normal(size=100) * 1e3, -rng.random(7), rng.random(5) + 1e-300,
+                   np.array([-np.inf, -0.0, 0.0, 5e-324, -5e-324, np.inf]), np.array([-3.0])):
+        assert extremes(values) == (values.max(), values.min())
+    assert np.isnan(extremes(np.array([1.0, np.nan, -1.0]))[0])  # NaN is not dropped
+    assert np.isnan(extremes(np.array([1.0, -np.nan, -1.0]))[1])
+
+
+def _long_potentials(num_states, lengths, seed):
+    generator = torch.Generator().manual_seed(seed)
+    n, t = len(lengths), max(lengths)
+    return inference.HMMPotentials(
+        torch.log_softmax(torch.randn(n, num_states, generator=generator, dtype=torch.float64), -1),
+        torch.log_softmax(2 * torch.randn(n, t - 1, num_states, num_states, generator=generator, dtype=torch.float64), -1),
+        3 * torch.randn(n, t, num_states, generator=generator, dtype=torch.float64),
+        torch.arange(t) < torch.tensor(lengths)[:, None],
+    )
+
+
+# Lengths around the kernel's blocks of 128 steps and beyond the backward pass's prefetch
+# distance (227 steps at K = 3, 20 at K = 10, 1 at K = 50).
+@pytest.mark.parametrize("num_states,lengths", [(3, [300, 1, 2, 128, 129]), (10, [129, 1, 22, 128]), (50, [40, 3])], ids=str)
+def test_kernel_smoother_matches_scan_across_blocks(num_states, lengths):
+    potentials = _long_potentials(num_states, lengths, seed=num_states)
+    kernel = inference.forward_backward(potentials, method="kernel")
+    scan = inference.forward_backward(potentials, method="scan")
+    torch.testing.assert_close(kernel.log_likelihood, scan.log_likelihood, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(kernel.gamma, scan.gamma, rtol=0, atol=1e-10)
+    torch.testing.assert_close(kernel.xi, scan.xi, rtol=0, atol=1e-10)
+    assert (kernel.gamma[~potentials.mask] == 0).all() and (kernel.xi[~potentials.mask[:, 1:]] == 0).all()
+
+
+def test_kernel_smoother_sends_nan_potentials_to_log_space_and_keeps_the_other_chains():
+    import numpy as np
+
+    from inference.kernels import log_forward_backward
+
+    potentials = _long_potentials(3, [50, 50, 50], seed=10)
+    log_transition, log_likelihood = potentials.log_transition.clone(), potentials.log_likelihood.clone()
+    log_transition[0, 20, 1, 2] = torch.nan
+    log_likelihood[1, 30, 0] = torch.nan
+    potentials = potentials._replace(log_transition=log_transition, log_likelihood=log_likelihood)
+    kernel = inference.forward_backward(potentials, method="kernel")
+    # The chains with NaN get the log-space recursion's answer, whatever it makes of NaN.
+    gamma, xi, total = torch.zeros_like(kernel.gamma), torch.zeros_like(kernel.xi), torch.zeros_like(kernel.log_likelihood)
+    arrays = (p.numpy() for p in (potentials.log_initial, log_transition, log_likelihood, potentials.mask.sum(-1)))
+    log_forward_backward(*arrays, np.array([0, 1]), gamma.numpy(), xi.numpy(), total.numpy())
+    for computed, expected in zip((kernel.log_likelihood, kernel.gamma, kernel.xi), (total, gamma, xi)):
+        assert torch.equal(computed[:2].nan_to_num(), expected[:2].nan_to_num())
+    clean = inference.HMMPotentials(*(p[2:] for p in potentials[:4]))
+    scan = inference.forward_backward(clean, method="scan")
+    torch.testing.assert_close(kernel.log_likelihood[2:], scan.log_likelihood, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(kernel.gamma[2:], scan.gamma, rtol=0, atol=1e-10)
+    torch.testing.assert_close(kernel.xi[2:], scan.xi, rtol=0, atol=1e-10)
+
+
+def test_kernel_smoother_does_not_depend_on_the_number_of_threads(monkeypatch):
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has a single thread")
+    potentials = _long_potentials(4, [200, 150, 1, 200, 77], seed=11)
+    results = []
+    for threads in (1, 2):
+        monkeypatch.setattr(torch, "get_num_threads", lambda: threads)  # what use_torch_threads() reads
+        results.append(inference.forward_backward(potentials, method="kernel"))
+    for one, two in zip(results[0][:3], results[1][:3]):
+        assert torch.equal(one, two)  # each chain is one thread's: bit for bit
