@@ -1,5 +1,12 @@
 """k-means for initialising EM from per-step features: k-means++ seeding, and an ordered
-(segmental) variant whose clusters follow each other in time, for left-to-right models."""
+(segmental) variant whose clusters follow each other in time, for left-to-right models.
+
+Plain k-means on more than :data:`SUBSAMPLE` points runs on that many of them, drawn by
+the caller's generator, and then labels every point by its nearest centre: the centres
+of 32,768 points err by well under a per cent of the clusters' spread at the handful of
+clusters EM starts from, and a start is all they are for, while Lloyd's iterations over
+10^6 points took most of an initialisation (about 0.1 s each, up to 100 of them).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,12 @@ from torch import Tensor
 
 from .messages import most_likely_path
 from .potentials import HMMPotentials
+
+
+# Plain k-means on more points than this fits its centres on this many of them.
+SUBSAMPLE = 1 << 15
+# The nearest centres of all points are found this many points at a time (memory bound).
+_CHUNK = 1 << 16
 
 
 class KMeansResult(NamedTuple):
@@ -25,18 +38,51 @@ def kmeans(points: Tensor, num_clusters: int, generator: torch.Generator, max_it
 
     The caller standardises the features; a cluster that empties is re-seeded at
     the point farthest from its centre, so every label is used when ``n >= K``.
+    Beyond :data:`SUBSAMPLE` points the centres are those of Lloyd's algorithm on
+    :data:`SUBSAMPLE` points drawn without replacement by ``generator``, every point's
+    label is its nearest centre and the inertia is that of these labels; every label is
+    still used (each cluster keeps at least the subsample's points it ended with, up to
+    ties). Distances are taken as |x|^2 - 2 x . c + |c|^2 (:func:`nearest_centres`).
     """
     num_points = points.shape[0]
     if num_points < num_clusters:
         raise ValueError(f"k-means needs at least {num_clusters} points, got {num_points}")
+    if num_points <= SUBSAMPLE:
+        return _lloyd(points, num_clusters, generator, max_iter)
+    chosen = torch.randperm(num_points, generator=generator, device=generator.device)[:SUBSAMPLE].to(points.device)
+    centres = _lloyd(points[chosen], num_clusters, generator, max_iter).centres
+    labels, _ = nearest_centres(points, centres)
+    return KMeansResult(centres, labels, _inertia(points, centres, labels))
+
+
+def nearest_centres(points: Tensor, centres: Tensor) -> tuple[Tensor, Tensor]:
+    """The label ``(n,)`` of the nearest of ``centres (K, D)`` to each of ``points (n, D)`` and its
+    squared distance ``(n,)``, as |x|^2 - 2 x . c + |c|^2 by one product per chunk of points
+    (distances clamped at zero, where round-off takes them below)."""
+    labels = torch.empty(points.shape[0], dtype=torch.long, device=points.device)
+    distances = torch.empty(points.shape[0], dtype=points.dtype, device=points.device)
+    centre_norms = centres.square().sum(-1)[:, None]
+    for start in range(0, points.shape[0], _CHUNK):
+        block = points[start : start + _CHUNK]
+        # (K, chunk), so that the product and the minimum run along the points (several times
+        # the speed of the (chunk, K) layout for a handful of centres).
+        squares = torch.addmm(centre_norms, centres, block.T, alpha=-2.0)  # |c|^2 - 2 x . c
+        nearest = squares.min(0)
+        labels[start : start + _CHUNK] = nearest.indices
+        distances[start : start + _CHUNK] = (nearest.values + block.square().sum(-1)).clamp_min(0.0)
+    return labels, distances
+
+
+def _lloyd(points: Tensor, num_clusters: int, generator: torch.Generator, max_iter: int) -> KMeansResult:
+    """Lloyd's algorithm from a k-means++ start on all of ``points`` (see :func:`kmeans`)."""
+    num_points = points.shape[0]
     centres = _plus_plus(points, num_clusters, generator)
     labels = torch.full((num_points,), -1, dtype=torch.long, device=points.device)
     for _ in range(max_iter):
-        distances = torch.cdist(points, centres).square()
-        new_labels = distances.argmin(-1)
+        new_labels, distances = nearest_centres(points, centres)
         counts = torch.bincount(new_labels, minlength=num_clusters)
         if (counts == 0).any():
-            farthest = distances.gather(1, new_labels[:, None]).squeeze(1).argmax()
+            farthest = distances.argmax()
             new_labels[farthest] = int((counts == 0).nonzero()[0])
             counts = torch.bincount(new_labels, minlength=num_clusters)
         sums = torch.zeros_like(centres).index_add_(0, new_labels, points)
@@ -44,8 +90,12 @@ def kmeans(points: Tensor, num_clusters: int, generator: torch.Generator, max_it
         if torch.equal(new_labels, labels):
             break
         labels = new_labels
-    inertia = float(torch.cdist(points, centres).square().gather(1, labels[:, None]).sum())
-    return KMeansResult(centres, labels, inertia)
+    return KMeansResult(centres, labels, _inertia(points, centres, labels))
+
+
+def _inertia(points: Tensor, centres: Tensor, labels: Tensor) -> float:
+    """Sum of the squared distances of ``points`` to their clusters' centres (chunks of points)."""
+    return float(sum((points[i : i + _CHUNK] - centres[labels[i : i + _CHUNK]]).square().sum() for i in range(0, points.shape[0], _CHUNK)))
 
 
 def ordered_kmeans(
