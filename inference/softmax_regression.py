@@ -392,54 +392,6 @@ class _Problem:
         return state, step, met, iteration, moved
 
 
-def _newton_statistics(
-    weights: Tensor, features: Tensor, counts: Tensor, allowed: Tensor, free: Tensor,
-    log_probs: Tensor | None = None, out: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Expected log-likelihood ``(R,)``, its gradient ``(R, K, D)``, negative Hessian ``(R, K*D, K*D)``
-    and the log probabilities ``(n, R, K)``, which the caller may already have (``log_probs``).
-    The compiled pass writes log probabilities it computes into ``out`` where one is given.
-
-    ``counts`` is ``(n, R, K)``. Unpenalised; Hessian entries of classes that are not
-    ``free`` are meaningless (the caller masks them).
-    """
-    if use_compiled(features.shape[0], features, weights, counts, *([] if log_probs is None else [log_probs])):
-        return _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs, out)
-    if log_probs is None:
-        log_probs = masked_log_softmax(torch.einsum("nd,rkd->nrk", features, weights), allowed)
-    terms = torch.where(counts > 0, counts * log_probs, torch.zeros_like(log_probs))
-    probs = log_probs.exp()
-    totals = counts.sum(-1)  # (n, R)
-    gradient = torch.einsum("nrk,nd->rkd", counts - totals[..., None] * probs, features)
-    return terms.sum((0, 2)), gradient, _negative_hessian(features, probs, totals), log_probs
-
-
-def _compiled_newton_statistics(weights, features, counts, allowed, free, log_probs, out) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`_newton_statistics` by one compiled pass over the samples (:func:`inference.kernels.softmax_newton_sums`).
-
-    The pass sums the objective, the gradient and the pair blocks of the Hessian
-    per chunk of samples, without per-sample intermediate arrays.
-    """
-    from .kernels import softmax_newton_sums, use_torch_threads
-
-    num_rows, num_classes, dim = weights.shape
-    layout = [x.numpy() for x in (*_reached_classes(allowed), *_free_pairs(allowed, free))]
-    objective = features.new_empty(_KERNEL_CHUNKS, num_rows)
-    gradient = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes, dim)
-    moments = features.new_empty(_KERNEL_CHUNKS, num_rows, num_classes * (num_classes + 1) // 2, dim * (dim + 1) // 2)
-    given = log_probs is not None
-    if given:
-        log_probs = log_probs.contiguous()
-    else:
-        log_probs = out if out is not None else features.new_empty(features.shape[0], num_rows, num_classes)
-    use_torch_threads()
-    softmax_newton_sums(
-        features.numpy(), counts.numpy(), weights.contiguous().numpy(), *layout, log_probs.numpy(), given,
-        objective.numpy(), gradient.numpy(), moments.numpy(),
-    )
-    return objective.sum(0), gradient.sum(0), _hessian_from_pair_moments(moments.sum(0), num_classes, dim), log_probs
-
-
 def _reached_classes(allowed: Tensor) -> tuple[Tensor, Tensor]:
     """``(R, K)`` each row's allowed classes first, and their number ``(R,)`` (what the kernels loop over)."""
     return torch.argsort((~allowed).to(torch.int8), dim=1, stable=True), allowed.sum(1)

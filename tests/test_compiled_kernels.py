@@ -10,7 +10,7 @@ import torch
 
 import inference
 from inference import dispatch
-from inference.softmax_regression import _newton_statistics
+from inference.softmax_regression import _bind, _CompiledSums, _count_sums, _sample_passes
 
 
 @pytest.fixture(autouse=True)
@@ -37,7 +37,8 @@ def test_softmax_log_probabilities_match_torch_with_structural_zeros():
     torch.testing.assert_close(compiled[finite], reference[finite], rtol=0, atol=1e-12)
 
 
-def test_newton_statistics_are_the_autograd_derivatives_of_the_objective():
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch"])
+def test_newton_passes_are_the_autograd_derivatives_of_the_objective(compiled):
     generator = torch.Generator().manual_seed(1)
     n, rows, classes, dim = 400, 3, 3, 4
     features = _features(n, dim, generator)
@@ -47,7 +48,13 @@ def test_newton_statistics_are_the_autograd_derivatives_of_the_objective():
     free = allowed.clone()
     free[torch.arange(rows), torch.arange(rows)] = False
     weights = 0.3 * torch.randn(rows, classes, dim, generator=generator) * free[..., None]
-    objective, gradient, hessian, log_probs = _newton_statistics(weights, features, counts, allowed, free)
+    if compiled:
+        class_sums, totals = _count_sums(features, counts)
+        passes = _bind(_CompiledSums(features, totals, allowed, free), class_sums)
+    else:
+        passes = _sample_passes(features, counts, allowed)
+    every = torch.ones(rows, dtype=torch.bool)
+    result = passes(weights, every, every, True)
 
     def expected_log_likelihood(w):
         log_probs = inference.softmax_log_probabilities(features, w, allowed)
@@ -58,19 +65,14 @@ def test_newton_statistics_are_the_autograd_derivatives_of_the_objective():
     (autograd_gradient,) = torch.autograd.grad(value, at)
     autograd_hessian = torch.autograd.functional.hessian(expected_log_likelihood, weights)
     # Sums of 400 terms of order 1-10 in float64: agreement to 1e-9 is round-off.
-    torch.testing.assert_close(objective.sum(), value.detach(), rtol=1e-12, atol=1e-9)
-    torch.testing.assert_close(gradient * free[..., None], autograd_gradient * free[..., None], rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.fit.sum(), value.detach(), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(result.score * free[..., None], autograd_gradient * free[..., None], rtol=0, atol=1e-9)
     flat_free = free[..., None].expand(-1, -1, dim).reshape(rows, -1)
     for r in range(rows):
         block = -autograd_hessian[r, :, :, r].reshape(classes * dim, classes * dim)
         keep = flat_free[r]
-        torch.testing.assert_close(hessian[r][keep][:, keep], block[keep][:, keep], rtol=0, atol=1e-9)
-    # The pass also leaves the log probabilities, and taking them back instead of
-    # recomputing them gives the same sums (to round-off of the reassociated sums).
-    torch.testing.assert_close(log_probs, inference.softmax_log_probabilities(features, weights, allowed), rtol=0, atol=1e-13)
-    again = _newton_statistics(weights, features, counts, allowed, free, log_probs.clone())
-    for given, computed in zip(again, (objective, gradient, hessian, log_probs)):
-        torch.testing.assert_close(given, computed, rtol=1e-13, atol=1e-12)
+        torch.testing.assert_close(result.curvature[r][keep][:, keep], block[keep][:, keep], rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.log_probs, inference.softmax_log_probabilities(features, weights, allowed), rtol=0, atol=1e-13)
 
 
 def test_whitened_residual_log_density_matches_torch_on_strided_inputs():
