@@ -487,9 +487,10 @@ def _newton_sums_kernel(
     (it adds exact zeros). With ``write`` the pass also writes ``log_probs (n, R, K)``,
     log softmax_j(W_r phi_n) of every row, active or not (-inf outside its classes), as
     :func:`inference.kernels.softmax_log_probabilities` does. Samples are taken ``_BLOCK``
-    at a time, class-major; sums may be reassociated (round-off only). Four features (D = 4,
-    the wrench's three and the constant) take unrolled loops for the logits, the expected
-    features and the Hessian's pairs (:func:`_pair_moments_10`).
+    at a time, class-major, each row's softmax by the block function of
+    :func:`inference.kernels.softmax_log_probabilities`; sums may be reassociated (round-off
+    only). Four features (D = 4, the wrench's three and the constant) take unrolled loops for
+    the expected features and the Hessian's pairs (:func:`_pair_moments_10`).
     """
     num_samples, dim = features.shape
     num_rows = weights.shape[0]
@@ -535,7 +536,7 @@ def _newton_sums_kernel(
                             phi[d, b] = features[start + b, d]
                     loaded = True
                 reached = class_counts[r]
-                _block_softmax(weights[r], classes[r], reached, phi, n, write, logit, prob, log_norm, norm)
+                _block_log_softmax(weights[r], classes[r], reached, phi, n, logit, prob, log_norm, norm)
                 if write:
                     for a in range(reached):
                         j = classes[r, a]
@@ -596,45 +597,6 @@ def _newton_sums_kernel(
                     for r in range(num_rows):
                         for j in range(result.shape[1]):
                             log_probs[start + b, r, j] = result[r, j, b]
-
-
-def _block_softmax(weights, classes, reached, phi, n, log_probs, logit, prob, log_norm, norm):
-    """One row's softmax ``prob[a]`` of class ``classes[a]`` over its ``reached`` classes and the log
-    partition ``log_norm`` for the first ``n`` samples of a block; with ``log_probs`` ``logit[a]``
-    ends as the log softmax (else it holds the exponentials). ``norm``: scratch."""
-    dim = phi.shape[0]
-    for b in range(n):
-        log_norm[b] = -np.inf  # the largest logit, first
-    for a in range(reached):
-        w = weights[classes[a]]
-        if dim == 4:
-            w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
-            for b in range(n):
-                logit[a, b] = w0 * phi[0, b] + w1 * phi[1, b] + w2 * phi[2, b] + w3 * phi[3, b]
-        else:
-            for b in range(n):
-                logit[a, b] = 0.0
-            for d in range(dim):
-                for b in range(n):
-                    logit[a, b] += w[d] * phi[d, b]
-        for b in range(n):  # (a comparison, which vectorises where max() does not)
-            log_norm[b] = logit[a, b] if logit[a, b] > log_norm[b] else log_norm[b]
-    for b in range(n):
-        norm[b] = 0.0
-    for a in range(reached):
-        for b in range(n):
-            prob[a, b] = exp_nonpositive(logit[a, b] - log_norm[b])
-            norm[b] += prob[a, b]
-    for b in range(n):
-        log_norm[b] += log_positive(norm[b])
-        norm[b] = 1.0 / norm[b]
-    for a in range(reached):
-        for b in range(n):
-            prob[a, b] *= norm[b]
-    if log_probs:
-        for a in range(reached):
-            for b in range(n):
-                logit[a, b] -= log_norm[b]
 
 
 def _pair_moments_10(weighted, prob, products, n, pairs, pair_columns, pair_count, moments):
@@ -704,7 +666,7 @@ def _kernels() -> _Kernels:
     # The helpers the kernels call are compiled first and bound to their names here (numba
     # resolves globals when it compiles), so that importing this module imports no numba.
     globals().update(numba=numba_module, np=numpy_module, exp_nonpositive=kernels.exp_nonpositive, log_positive=kernels.log_positive)
-    globals().update(_block_softmax=numba_module.njit(inline="always", **options)(_block_softmax),
+    globals().update(_block_log_softmax=kernels._block_log_softmax,
                      _pair_moments_10=numba_module.njit(inline="always", **options)(_pair_moments_10))
     return _Kernels(numba_module.njit(parallel=True, **options)(_count_sums_kernel),
                     numba_module.njit(parallel=True, **options)(_newton_sums_kernel))
